@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Set up SEA Lab on a fresh Debian machine: system packages, a virtualenv with the project
+# and its dependencies from the package registries.  Idempotent and quick when done before.
+#   bash scripts/setup.sh          # runtime
+#   bash scripts/setup.sh --test   # + test dependencies and the browser for browser tests
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+want_test=0
+[ "${1:-}" = "--test" ] && want_test=1
+
+# -- system packages (Debian) ------------------------------------------------------------
+apt_pkgs=(rt-tests)                       # cyclictest, for `sealab bench loop`
+[ $want_test = 1 ] && apt_pkgs+=(chromium) # browser tests (Playwright drives Debian's chromium)
+missing=()
+for p in "${apt_pkgs[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" != 0 ] && command -v sudo >/dev/null 2>&1 && SUDO=sudo
+    echo "setup: installing system packages: ${missing[*]}"
+    $SUDO apt-get update -qq || true
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null \
+      || echo "setup: warning: could not install ${missing[*]} (the features that need them will say so)"
+  else
+    echo "setup: warning: no apt-get; please install: ${missing[*]}"
+  fi
+fi
+
+# -- python ------------------------------------------------------------------------------
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.sealab-installed
+extras=""; [ $want_test = 1 ] && extras="[test]"
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || ! grep -qx "extras=$extras" "$stamp"; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -e ".$extras"
+  echo "extras=$extras" > "$stamp"
+fi
+echo "setup: ready (.venv)"

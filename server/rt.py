@@ -1,0 +1,286 @@
+"""Timing helpers for a Python real-time loop on Linux.
+
+- :func:`configure_realtime` asks for SCHED_FIFO, a CPU, locked memory and a 1 ns timer
+  slack, and returns what it could not get as warnings (it never raises for permissions).
+- :class:`LoopGc` freezes and disables the garbage collector for the loop, with an explicit
+  :meth:`LoopGc.collect` the loop calls in idle time.
+- :class:`PeriodicWaiter` waits for the next deadline (sleep, then spin the last stretch)
+  and reports the wake-up lateness.
+
+Run ``python -m server.rt`` to measure the waiter on this machine.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import resource
+import sys
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = [
+    "LoopGc",
+    "PeriodicWaiter",
+    "Tick",
+    "configure_realtime",
+    "measure_waiter",
+]
+
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+_PR_SET_TIMERSLACK = 29
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    except OSError:
+        return None
+
+
+def configure_realtime(
+    priority: int | None = None,
+    cpu: int | None = None,
+    *,
+    lock_memory: bool = True,
+    timer_slack_ns: int | None = 1,
+) -> list[str]:
+    """Make the calling process as real-time as this machine permits.
+
+    Args:
+        priority: SCHED_FIFO priority (1..99), or None to keep the current policy.
+        cpu: CPU index to pin the process to, or None to keep the current affinity.
+        lock_memory: ``mlockall`` the process memory (current and, where the memlock limit is
+            unlimited or we are root, future pages; otherwise current pages only).
+        timer_slack_ns: timer slack for sleeps, ns (Linux default 50 µs), or None to keep it.
+
+    Returns:
+        Human-readable warnings, one per request that was refused or is unavailable; an
+        empty list means everything was applied.
+
+    Raises:
+        ValueError: ``priority`` outside the SCHED_FIFO range or ``cpu`` not in this
+            process's allowed CPU set (argument errors, not permission errors).
+    """
+    warnings: list[str] = []
+    if priority is not None:
+        if not hasattr(os, "sched_setscheduler"):
+            warnings.append("SCHED_FIFO unavailable on this platform")
+        else:
+            lo = os.sched_get_priority_min(os.SCHED_FIFO)
+            hi = os.sched_get_priority_max(os.SCHED_FIFO)
+            if not lo <= priority <= hi:
+                raise ValueError(f"SCHED_FIFO priority must be in [{lo}, {hi}], got {priority}")
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except PermissionError:
+                soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+                warnings.append(
+                    f"SCHED_FIFO priority {priority} not permitted (RLIMIT_RTPRIO={soft}); "
+                    "running SCHED_OTHER: grant CAP_SYS_NICE or an rtprio limit"
+                )
+            except OSError as exc:
+                warnings.append(f"SCHED_FIFO priority {priority} failed: {exc}")
+    if cpu is not None:
+        if not hasattr(os, "sched_setaffinity"):
+            warnings.append("CPU affinity unavailable on this platform")
+        else:
+            allowed = os.sched_getaffinity(0)
+            if cpu not in allowed:
+                raise ValueError(f"cpu {cpu} not in allowed CPUs {sorted(allowed)}")
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except OSError as exc:
+                warnings.append(f"pinning to CPU {cpu} failed: {exc}")
+    libc = _libc()
+    if lock_memory:
+        warnings.extend(_lock_memory(libc))
+    if timer_slack_ns is not None and sys.platform.startswith("linux"):
+        if libc is None or libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0):
+            warnings.append(f"setting timer slack to {timer_slack_ns} ns failed")
+    return warnings
+
+
+def _lock_memory(libc: ctypes.CDLL | None) -> list[str]:
+    if libc is None or not hasattr(libc, "mlockall"):
+        return ["mlockall unavailable: memory not locked"]
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    # MCL_FUTURE under a finite limit makes later allocations fail with ENOMEM: avoid it.
+    flags = _MCL_CURRENT
+    if soft == resource.RLIM_INFINITY or os.geteuid() == 0:
+        flags |= _MCL_FUTURE
+    if libc.mlockall(flags) != 0:
+        err = ctypes.get_errno()
+        return [f"mlockall failed ({os.strerror(err)}, RLIMIT_MEMLOCK={soft}): memory not locked"]
+    if not flags & _MCL_FUTURE:
+        return [f"memory locked for current pages only (RLIMIT_MEMLOCK={soft} bytes)"]
+    return []
+
+
+class LoopGc:
+    """Keep the cyclic garbage collector out of the loop's ticks.
+
+    On entry: full collection, ``gc.freeze()`` (moves everything alive to the permanent
+    generation, so later collections skip it) and ``gc.disable()``. The loop calls
+    :meth:`collect` when it has slack (e.g. right after a commit, when the next deadline is
+    far enough away). On exit the previous GC state is restored::
+
+        with LoopGc() as lgc:
+            while running:
+                ...
+                if tick % 2000 == 0:
+                    lgc.collect()
+    """
+
+    def __init__(self) -> None:
+        self._was_enabled = gc.isenabled()
+        self.collections = 0
+        self.last_collect_ns = 0
+
+    def __enter__(self) -> LoopGc:
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def collect(self, generation: int = 0) -> int:
+        """Run one collection of ``generation`` (0 is cheapest); return its duration, ns."""
+        t0 = time.perf_counter_ns()
+        gc.collect(generation)
+        self.last_collect_ns = time.perf_counter_ns() - t0
+        self.collections += 1
+        return self.last_collect_ns
+
+    def __exit__(self, *exc: object) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
+
+
+class Tick(NamedTuple):
+    """Result of one :meth:`PeriodicWaiter.wait`."""
+
+    deadline_ns: int  # the deadline waited for, CLOCK_MONOTONIC ns
+    wake_ns: int  # when the wait returned, CLOCK_MONOTONIC ns
+    lateness_ns: int  # wake_ns - deadline_ns, >= 0
+    missed: bool  # lateness > period / 2
+    skipped: int  # whole periods dropped to resynchronise after this wake-up
+
+
+class PeriodicWaiter:
+    """Wait for deadlines on a fixed grid of ``period_ns`` with sleep-then-spin.
+
+    Each :meth:`wait` sleeps until ``spin_ns`` before the deadline, then spins on
+    ``time.monotonic_ns`` until the deadline. A wake-up more than half a period late is
+    *missed*; if it is a whole period or more late, the skipped deadlines are dropped (the
+    grid is kept, the loop is not made to burst through the backlog).
+
+    Args:
+        period_ns: tick period, ns (500_000 for 2 kHz).
+        spin_ns: final stretch spent spinning instead of sleeping, ns.
+
+    Raises:
+        ValueError: ``period_ns`` not positive or ``spin_ns`` negative.
+    """
+
+    def __init__(self, period_ns: int, *, spin_ns: int = 150_000) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be positive, got {period_ns}")
+        if spin_ns < 0:
+            raise ValueError(f"spin_ns must be >= 0, got {spin_ns}")
+        self.period_ns = int(period_ns)
+        self.spin_ns = int(min(spin_ns, period_ns))
+        self.deadline_ns = 0
+        self.missed_count = 0
+        self.skipped_count = 0
+        self.ticks = 0
+
+    def start(self, t0_ns: int | None = None) -> int:
+        """Set the grid: the first deadline is ``t0_ns + period`` (default: now); return it."""
+        if t0_ns is None:
+            t0_ns = time.monotonic_ns()
+        self.deadline_ns = t0_ns + self.period_ns
+        return self.deadline_ns
+
+    def wait(self) -> Tick:
+        """Wait for the next deadline and advance the grid; return the wake-up timing."""
+        if self.deadline_ns == 0:
+            self.start()
+        deadline = self.deadline_ns
+        now = time.monotonic_ns()
+        sleep_ns = deadline - self.spin_ns - now
+        if sleep_ns > 0:
+            time.sleep(sleep_ns / 1e9)
+        while (now := time.monotonic_ns()) < deadline:
+            pass
+        lateness = now - deadline
+        period = self.period_ns
+        missed = lateness > period // 2
+        skipped = lateness // period
+        self.deadline_ns = deadline + (skipped + 1) * period
+        self.ticks += 1
+        if missed:
+            self.missed_count += 1
+        self.skipped_count += skipped
+        return Tick(deadline, now, lateness, missed, skipped)
+
+
+def measure_waiter(
+    duration_s: float = 10.0,
+    period_ns: int = 500_000,
+    *,
+    spin_ns: int = 150_000,
+    priority: int | None = None,
+    cpu: int | None = None,
+) -> dict[str, float]:
+    """Run a :class:`PeriodicWaiter` for ``duration_s`` s and return its lateness statistics.
+
+    Returns a dict with ``p50_us``, ``p99_us``, ``p999_us``, ``max_us`` (wake-up lateness,
+    µs), ``ticks``, ``missed``, ``skipped`` and ``warnings`` (count from
+    :func:`configure_realtime`, only called when ``priority`` or ``cpu`` is given).
+    """
+    warnings: list[str] = []
+    if priority is not None or cpu is not None:
+        warnings = configure_realtime(priority, cpu)
+        for w in warnings:
+            print("warning:", w)
+    n = int(duration_s * 1e9 / period_ns)
+    late = np.empty(n, dtype=np.int64)
+    waiter = PeriodicWaiter(period_ns, spin_ns=spin_ns)
+    with LoopGc():
+        waiter.start()
+        for i in range(n):
+            late[i] = waiter.wait().lateness_ns
+    us = late / 1e3
+    return {
+        "p50_us": float(np.percentile(us, 50)),
+        "p99_us": float(np.percentile(us, 99)),
+        "p999_us": float(np.percentile(us, 99.9)),
+        "max_us": float(us.max()),
+        "ticks": float(n),
+        "missed": float(waiter.missed_count),
+        "skipped": float(waiter.skipped_count),
+        "warnings": float(len(warnings)),
+    }
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="measure PeriodicWaiter lateness")
+    ap.add_argument("--duration", type=float, default=10.0, help="s")
+    ap.add_argument("--period-us", type=int, default=500)
+    ap.add_argument("--spin-us", type=int, default=150)
+    ap.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority")
+    ap.add_argument("--cpu", type=int, default=None)
+    a = ap.parse_args()
+    stats = measure_waiter(
+        a.duration, a.period_us * 1000, spin_ns=a.spin_us * 1000, priority=a.priority, cpu=a.cpu
+    )
+    print("  ".join(f"{k}={v:.2f}" for k, v in stats.items()))
