@@ -14,9 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from .references import smoothstep9
+from .references import SMOOTHSTEP9_COEFFS
 
-__all__ = ["Disturbance", "RandomWindow", "TorqueStep", "DisturbanceSet", "disturbance_from_dict"]
+__all__ = ["Disturbance", "RandomWindow", "TorqueStep", "Shifted", "DisturbanceSet", "disturbance_from_dict"]
+
+
+def _smooth_edge(x: np.ndarray) -> np.ndarray:
+    """The C⁴ smooth step of :func:`references.smoothstep9` on an array (clamped to [0, 1])."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.polynomial.polynomial.polyval(x, SMOOTHSTEP9_COEFFS)
 
 
 class Disturbance:
@@ -78,8 +84,7 @@ class RandomWindow(Disturbance):
         x = x / std * self.rms_Nm if std > 0 else x * 0
         t = np.arange(n) / self.sample_hz
         if self.edge_s > 0:
-            w = np.array([smoothstep9(ti / self.edge_s)[0] * smoothstep9((span - ti) / self.edge_s)[0] for ti in t])
-            x = x * w
+            x = x * _smooth_edge(t / self.edge_s) * _smooth_edge((span - t) / self.edge_s)
         self._samples = x
         self._list = x.tolist()
 
@@ -121,6 +126,26 @@ class TorqueStep(Disturbance):
     def to_dict(self) -> dict[str, Any]:
         return {"type": "step", "torque_Nm": self.torque_Nm_value, "t0_s": self.t0_s,
                 "t1_s": None if math.isinf(self.t1_s) else self.t1_s}
+
+
+class Shifted(Disturbance):
+    """``base`` delayed by ``offset_s``: torque(t) = base.torque(t − offset_s).  Cheap to make,
+    so a prepared disturbance can be started "now" inside a control tick."""
+
+    def __init__(self, base: Disturbance, offset_s: float) -> None:
+        self.base = base
+        self.offset_s = float(offset_s)
+
+    def torque_Nm(self, t_s: float) -> float:
+        return self.base.torque_Nm(t_s - self.offset_s)
+
+    @property
+    def window_s(self) -> tuple[float, float] | None:
+        w = self.base.window_s
+        return None if w is None else (w[0] + self.offset_s, w[1] + self.offset_s)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.base.to_dict(), "offset_s": self.offset_s}
 
 
 class DisturbanceSet(Disturbance):

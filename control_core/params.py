@@ -42,7 +42,10 @@ __all__ = [
     "ForceGains",
     "ObserverGains",
     "ControllerConfig",
+    "SafetyLimits",
     "GRAVITY_M_S2",
+    "flatten",
+    "with_updates",
     "poly_coeffs",
 ]
 
@@ -366,3 +369,27 @@ def _coerce(name: str, value: Any, current: Any) -> Any:
             raise ParameterError(f"{name} must be a string, got {value!r}")
         return value
     return value
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits the control loop enforces every tick; a violation latches a fault.
+
+    Torque commands are clamped to ``ControllerConfig.tau_max_Nm`` (never a fault); a
+    non-finite command, a link angle outside [``q_min_rad``, ``q_max_rad``] or a spring
+    deflection |θ − q| above ``deflection_max_rad`` is.
+    """
+
+    q_min_rad: float = -3.0
+    q_max_rad: float = 3.0
+    deflection_max_rad: float = 0.25  #: ≈ 14 N·m of spring torque at k = 56 N·m/rad
+
+    def __post_init__(self) -> None:
+        for n in ("q_min_rad", "q_max_rad", "deflection_max_rad"):
+            v = getattr(self, n)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ParameterError(f"SafetyLimits.{n} must be a finite number, got {v!r}")
+        if not self.q_min_rad < self.q_max_rad:
+            raise ParameterError("SafetyLimits needs q_min_rad < q_max_rad")
+        if self.deflection_max_rad <= 0:
+            raise ParameterError("SafetyLimits.deflection_max_rad must be > 0")

@@ -73,7 +73,8 @@ def _derivative_table(c: Sequence[float], n: int = 4) -> list[list[float]]:
 
 
 # S(x) = x⁵(126 − 420x + 540x² − 315x³ + 70x⁴): 0→1 with derivatives 1..4 zero at both ends.
-_SMOOTH9 = _derivative_table([0, 0, 0, 0, 0, 126.0, -420.0, 540.0, -315.0, 70.0])
+SMOOTHSTEP9_COEFFS = (0.0, 0.0, 0.0, 0.0, 0.0, 126.0, -420.0, 540.0, -315.0, 70.0)
+_SMOOTH9 = _derivative_table(SMOOTHSTEP9_COEFFS)
 
 
 def smoothstep9(x: float) -> Derivs:

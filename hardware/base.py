@@ -100,6 +100,12 @@ class Feedback:
     """True motor angle referred to the link side, rad (simulator only; NaN if unknown)."""
     status: int = 0
     """Bitmask of :class:`Status` flags (and backend-specific bits 16..31)."""
+    tau_s_true_Nm: float = math.nan
+    """True spring torque, N·m (simulator only)."""
+    tau_dis_Nm: float = math.nan
+    """Injected external torque on the link, N·m (simulator only)."""
+    tau_env_Nm: float = math.nan
+    """Torque of the environment (wall, human) on the link, N·m (simulator only)."""
 
 
 _OPEN_STATES = (BackendState.ACTIVE, BackendState.SAFE_STOPPED, BackendState.FAULTED)

@@ -7,6 +7,7 @@ speed of a 20 s preset relative to real time, and the wall time of a 64-variant 
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -79,4 +80,123 @@ def bench_core(sweep: bool = True) -> dict[str, Any]:
         wall, jobs = _sweep_64()
         out["sweep_64_fig4b_wall_s"] = wall
         out["sweep_processes"] = jobs
+    return out
+
+
+# -- the control loop ---------------------------------------------------------------------
+
+def _reader_process(name: str, stop_after_s: float, rate_hz: float = 100.0) -> None:
+    """Another process reading the ring at ``rate_hz`` (the load of a streaming server)."""
+    from server.shm import StateSegment
+
+    seg = StateSegment.attach(name)
+    seq = seg.write_count
+    end = time.monotonic() + stop_after_s
+    while time.monotonic() < end:
+        res = seg.since(seq)
+        seq = res.last_seq
+        time.sleep(1.0 / rate_hz)
+    seg.close()
+
+
+def _proc_cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_loop(args: Any) -> dict[str, Any]:
+    """``sealab bench loop``: the control process on the simulator (running fig4b) for
+    ``--seconds`` while another process reads the ring at 100 Hz; then cyclictest for the
+    same time on the same CPU.  Lateness, missed deadlines, compute time, CPU use, command
+    latency and ring read cost."""
+    import multiprocessing as mp
+    import subprocess
+    import sys
+    import uuid
+
+    import numpy as np
+
+    from server.client import LoopClient
+    from server.cyclictest import run_cyclictest
+
+    seconds = float(getattr(args, "seconds", 60.0))
+    name = f"sealab-bench-{uuid.uuid4().hex[:8]}"
+    cpu = (os.cpu_count() or 1) - 1
+    proc = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", name, "--cpu", str(cpu),
+                             "--duration", str(seconds + 30)], stderr=subprocess.PIPE, text=True)
+    out: dict[str, Any] = {}
+    try:
+        client = LoopClient.attach(name, timeout_s=20)
+        client.command({"op": "preset", "name": "fig4b"})
+        reader = mp.get_context("spawn").Process(target=_reader_process, args=(name, seconds + 2))
+        reader.start()
+        time.sleep(1.0)  # let the reader attach
+        seg = client.seg
+        seq = seg.write_count
+        lat, comp = [], []
+        cmd_ticks, wait_ms, read_ms = [], [], []
+        cpu0, t0 = _proc_cpu_s(proc.pid), time.monotonic()
+        end = t0 + seconds
+        rho = 0.02
+        next_cmd = t0 + 0.25
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if now >= next_cmd:
+                next_cmd = now + 0.25
+                rho = 0.03 if rho == 0.02 else 0.02
+                before = seg.write_count
+                t_send = time.perf_counter()
+                v = client.command({"op": "params", "set": {"position.rho_Nm": rho}})
+                wait_ms.append((time.perf_counter() - t_send) * 1e3)
+                recs = client.window(200)
+                hit = recs["seq"][recs["cmd_version"] >= v]
+                if hit.size:
+                    cmd_ticks.append(int(hit[0]) - before + 1)
+            t_r = time.perf_counter()
+            client.window(1000)
+            read_ms.append((time.perf_counter() - t_r) * 1e3)
+            res = seg.since(seq)
+            seq = res.last_seq
+            if res.records.size:
+                lat.append(res.records["lateness_ns"].copy())
+                comp.append(res.records["compute_ns"].copy())
+            time.sleep(0.05)
+        cpu_s = _proc_cpu_s(proc.pid) - cpu0
+        wall = time.monotonic() - t0
+        reader.join(timeout=5)
+        lat_a = np.concatenate(lat) / 1e3
+        comp_a = np.concatenate(comp) / 1e3
+        period_us = 1e6 / seg.tick_rate_hz
+        ticks = lat_a.size
+        missed = int(np.sum(lat_a > period_us / 2))
+        out.update({
+            "seconds": wall, "ticks": ticks,
+            "lateness_p50_us": float(np.percentile(lat_a, 50)), "lateness_p99_us": float(np.percentile(lat_a, 99)),
+            "lateness_p999_us": float(np.percentile(lat_a, 99.9)), "lateness_max_us": float(lat_a.max()),
+            "missed_deadlines": missed, "missed_per_1e5_ticks": missed / ticks * 1e5,
+            "compute_p50_us": float(np.percentile(comp_a, 50)), "compute_p99_us": float(np.percentile(comp_a, 99)),
+            "loop_cpu_percent": 100 * cpu_s / wall,
+            "command_applied_ticks_p99": float(np.percentile(cmd_ticks, 99)) if cmd_ticks else math.nan,
+            "wait_applied_ms_p99": float(np.percentile(wait_ms, 99)) if wait_ms else math.nan,
+            "read_latest_1000_ms_p99": float(np.percentile(read_ms, 99)),
+            "commands_sent": len(wait_ms),
+        })
+        client.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    ct, reason = run_cyclictest(seconds, interval_us=500, threshold_us=250, priority=80, cpu=cpu)
+    if ct is None:
+        out["cyclictest"] = f"not run: {reason}"
+    else:
+        out.update({"cyclictest_p50_us": ct["p50_us"], "cyclictest_p99_us": ct["p99_us"],
+                    "cyclictest_p999_us": ct["p999_us"], "cyclictest_max_us": ct["max_us"],
+                    "cyclictest_missed": ct["above_threshold"],
+                    "cyclictest_missed_per_1e5": ct["above_threshold"] / max(ct["samples"], 1) * 1e5})
+        out["ratio_p99_loop_over_cyclictest"] = out["lateness_p99_us"] / max(ct["p99_us"], 1e-9)
+        out["ratio_p999_loop_over_cyclictest"] = out["lateness_p999_us"] / max(ct["p999_us"], 1e-9)
     return out

@@ -234,9 +234,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
-    for register in SUBCOMMANDS:
+    for register in _registered():
         register(sub)
     return p
+
+
+def _registered() -> list[Callable[[Any], None]]:
+    """Subcommands defined in other modules (imported here, so `sealab sim` stays light)."""
+    from server import control_process
+
+    return [control_process.register, *SUBCOMMANDS]
 
 
 #: Functions ``register(subparsers)`` that add further subcommands.

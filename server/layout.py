@@ -94,6 +94,8 @@ RECORD_FIELDS: tuple[Field, ...] = (
     Field("tau_m_Nm", "f8", "N·m", "commanded motor torque, link side"),
     Field("tau_m_applied_Nm", "f8", "N·m", "motor torque after saturation, link side"),
     Field("tau_dis_Nm", "f8", "N·m", "injected external disturbance (simulator)"),
+    Field("tau_s_true_Nm", "f8", "N·m", "spring torque, simulator truth (NaN on hardware)"),
+    Field("tau_env_Nm", "f8", "N·m", "torque of the environment on the link (simulator)"),
     Field("d2_hat_rad_s2", "f8", "rad/s²", "estimated lumped disturbance d2"),
     Field("d2_dot_hat_rad_s3", "f8", "rad/s³", "estimated first derivative of d2"),
     Field("d2_ddot_hat_rad_s4", "f8", "rad/s⁴", "estimated second derivative of d2"),

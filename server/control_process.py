@@ -1,0 +1,663 @@
+"""The control process: read → observe → control → write at 2 kHz, one record per tick
+into the shared-memory ring, commands from the command block.
+
+Run it with ``sealab control`` (``sealab serve`` starts it too).  It owns the backend and
+keeps running when the server dies or restarts.
+
+Every tick (:meth:`ControlLoop.tick`)::
+
+    wait for the deadline (sleep, then spin)      -> lateness
+    apply a new command, if any (validated first, all or nothing)
+    backend.read()                                -> encoder angles
+    safety checks, ControlStack.step()            -> τ_m
+    backend.write(τ_m)
+    fill and commit the state record; ack the command
+
+Faults (bit values in :class:`Fault`) latch: the backend goes to its safe state (zero
+torque), the mode drops to idle, and everything but ``clear_fault``/``estop`` is refused
+until a ``clear_fault`` command.
+
+Commands are JSON objects: ``{"op": ...}`` or ``{"ops": [{"op": ...}, ...]}`` (applied
+atomically: all ops are validated before any is applied).  Ops:
+
+==================  ==========================================================================
+op                  fields
+==================  ==========================================================================
+``mode``            ``mode``: idle | position | force
+``params``          ``set``: {dotted ControllerConfig name: value} (e.g. ``position.rho_Nm``)
+``safety``          ``set``: {SafetyLimits field: value}
+``reference``       ``reference``: JSON reference; ``kind``: position | force (default: mode)
+``preset``          ``name``; ``settings`` (as ``sealab sim --set``); ``reset`` (sim: put
+                    the actuator at the preset's start; default true); starts the preset now
+``rho_schedule``    ``points``: [[t_s from now, factor], ...] (empty clears)
+``enable``          re-arm a disabled backend
+``disable``         zero torque (backend safe stop) without a fault
+``estop``           latch the emergency-stop fault
+``clear_fault``     clear latched faults (re-latches at once if the cause persists)
+``sim``             simulator only: ``action`` = weight (``weight_kg``) | inject
+                    (``disturbance``, times relative to now) | clear_disturbances |
+                    environment (``environment``) | human_hold (``q_rad`` or null) | reset
+                    (``q0_rad``)
+==================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import enum
+import threading
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import replace
+from typing import Any, Callable
+
+from control_core.controllers import MODE_CODES, MODES, ControlStack
+from control_core.params import ControllerConfig, ParameterError, SafetyLimits, flatten, with_updates
+from control_core.references import Reference, reference_from_dict
+from control_core.scenario import Scenario, _schedule_value, apply_settings, get_preset
+from hardware import Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, create_backend
+from server.layout import ACK_OK, WriterState
+from server.shm import CommandDecodeError, StateSegment
+
+__all__ = ["Fault", "ControlLoop", "CommandError", "DEFAULT_SHM_NAME", "main", "register"]
+
+DEFAULT_SHM_NAME = "sealab"
+#: Ack status codes (0 = applied).
+ACK_INVALID = 1
+ACK_REFUSED = 2
+
+
+class Fault(enum.IntFlag):
+    """Latched fault bits (record field ``fault`` and the header's ``fault``)."""
+
+    NONE = 0
+    ESTOP = 1 << 0
+    TORQUE_NONFINITE = 1 << 1
+    POSITION_LIMIT = 1 << 2
+    DEFLECTION_LIMIT = 1 << 3
+    SENSOR_NONFINITE = 1 << 4
+    BACKEND_IO = 1 << 5
+    BACKEND_TIMEOUT = 1 << 6
+    CONTROLLER_ERROR = 1 << 7
+
+
+class CommandError(ValueError):
+    """A command was invalid (``status`` ACK_INVALID) or refused in this state (ACK_REFUSED)."""
+
+    def __init__(self, message: str, status: int = ACK_INVALID) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def fault_names(bits: int) -> list[str]:
+    """Names of the set fault bits."""
+    return [f.name for f in Fault if f.value and bits & f.value]
+
+
+class ControlLoop:
+    """The loop's state and one :meth:`tick`; :meth:`run` paces it in real time.
+
+    ``backend`` must be open; ``segment`` is the writer side of the shared memory.
+    """
+
+    def __init__(self, backend: Backend, segment: StateSegment, *, config: ControllerConfig | None = None,
+                 safety: SafetyLimits | None = None, tick_rate_hz: float = 2000.0) -> None:
+        self.backend = backend
+        self.seg = segment
+        self.tick_rate_hz = float(tick_rate_hz)
+        self.T = 1.0 / self.tick_rate_hz
+        cfg = config or ControllerConfig()
+        if cfg.tick_rate_hz != self.tick_rate_hz:
+            cfg = replace(cfg, tick_rate_hz=self.tick_rate_hz)
+        self.stack = ControlStack(cfg)
+        self.safety = safety or SafetyLimits()
+        self.fault = 0
+        self.enabled = True
+        self.ref_t0 = 0.0  #: loop time at which the current reference's t = 0
+        self.rho_schedule: tuple = ()
+        self.rho_t0 = 0.0
+        self.preset: dict[str, Any] | None = None
+        self.ticks = 0
+        self.overruns = 0
+        self.cmd_version = 0
+        self.missed_feedback = 0
+        self._pending_ack: tuple[int, int, str] | None = None
+        self.t_s = 0.0
+        self.last_fault_reason = ""
+        self._is_sim = hasattr(backend, "set_environment") or hasattr(backend, "device")
+        # Commands are validated and their objects built off the tick ("prepared"), by a
+        # worker thread when the loop runs in real time; the tick only swaps them in.  The
+        # shadow holds the configuration as the already-prepared commands leave it.
+        self._shadow = {"config": self.stack.config, "safety": self.safety}
+        self._ready: collections.deque = collections.deque()
+        self._worker: threading.Thread | None = None
+        self._worker_stop = threading.Event()
+
+    # -- commands ---------------------------------------------------------------------
+    def _sim(self) -> Any:
+        """The simulator object behind the backend (SimBackend, or an emulated CAN device)."""
+        b = self.backend
+        if hasattr(b, "set_environment"):
+            return b
+        dev = getattr(b, "device", None)
+        if dev is not None and hasattr(dev, "set_environment"):
+            return dev
+        raise CommandError("this backend has no simulator controls", ACK_REFUSED)
+
+    def prepare(self, payload: dict[str, Any]) -> list[Callable[[], None]]:
+        """Validate a command and return the actions that apply it (nothing applied yet).
+
+        Raises :class:`CommandError` naming the offending op and field.
+        """
+        if not isinstance(payload, dict):
+            raise CommandError("a command must be a JSON object")
+        ops = payload.get("ops", [payload] if "op" in payload else None)
+        if not isinstance(ops, list) or not ops:
+            raise CommandError("a command needs 'op' or a non-empty 'ops' list")
+        actions: list[Callable[[], None]] = []
+        # staged copies so that ops in one command see each other (e.g. params then mode)
+        staged = dict(self._shadow)
+        for i, op in enumerate(ops):
+            try:
+                actions.extend(self._prepare_op(op, staged))
+            except CommandError as exc:
+                raise CommandError(f"ops[{i}] ({op.get('op') if isinstance(op, dict) else op!r}): {exc}",
+                                   exc.status) from None
+            except (ParameterError, ValueError, TypeError, KeyError) as exc:
+                msg = exc.args[0] if exc.args else str(exc)
+                raise CommandError(f"ops[{i}] ({op.get('op') if isinstance(op, dict) else op!r}): {msg}") from None
+        self._shadow = staged
+        return actions
+
+    def _prepare_op(self, op: Any, staged: dict[str, Any]) -> list[Callable[[], None]]:
+        if not isinstance(op, dict) or not isinstance(op.get("op"), str):
+            raise CommandError("each op must be an object with a string 'op'")
+        kind = op["op"]
+        faulted = self.fault != 0
+        if faulted and kind not in ("clear_fault", "estop", "sim", "disable", "safety"):
+            raise CommandError(f"refused: fault latched ({', '.join(fault_names(self.fault))}); clear it first",
+                               ACK_REFUSED)
+        if kind == "mode":
+            mode = op.get("mode")
+            if mode not in MODES:
+                raise CommandError(f"mode must be one of {MODES}, got {mode!r}")
+            return [lambda: self._set_mode(mode)]
+        if kind == "params":
+            updates = op.get("set")
+            if not isinstance(updates, dict) or not updates:
+                raise CommandError("'set' must be a non-empty object of parameter: value")
+            for k, v in updates.items():
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise CommandError(f"{k} must be finite, got {v!r}")
+            new = with_updates(staged["config"], updates)
+            if new.tick_rate_hz != self.tick_rate_hz:
+                raise CommandError("tick_rate_hz is fixed by the control process (restart it to change)")
+            staged["config"] = new
+            return [lambda: self.stack.configure(new)]
+        if kind == "safety":
+            updates = op.get("set")
+            if not isinstance(updates, dict) or not updates:
+                raise CommandError("'set' must be a non-empty object")
+            new_s = with_updates(staged["safety"], updates)
+            staged["safety"] = new_s
+            return [lambda: setattr(self, "safety", new_s)]
+        if kind == "reference":
+            ref = reference_from_dict(op.get("reference"))
+            rkind = op.get("kind")
+            if rkind not in (None, "position", "force"):
+                raise CommandError(f"kind must be 'position' or 'force', got {rkind!r}")
+            return [lambda: self._set_reference(ref, rkind)]
+        if kind == "preset":
+            return [self._prepare_preset(op, staged)]
+        if kind == "rho_schedule":
+            pts = op.get("points", [])
+            sched = _validate_schedule(pts)
+            return [lambda: self._set_rho_schedule(sched)]
+        if kind == "enable":
+            return [self._enable]
+        if kind == "disable":
+            return [self._disable]
+        if kind == "estop":
+            return [lambda: self.latch(Fault.ESTOP, "emergency stop")]
+        if kind == "clear_fault":
+            return [self._clear_fault]
+        if kind == "sim":
+            return [self._prepare_sim(op)]
+        raise CommandError(f"unknown op {kind!r}")
+
+    def _prepare_sim(self, op: dict[str, Any]) -> Callable[[], None]:
+        sim = self._sim()
+        action = op.get("action")
+        if action == "weight":
+            w = _finite(op.get("weight_kg"), "weight_kg")
+            if not 0 <= w <= 10:
+                raise CommandError("weight_kg must be in [0, 10]")
+            plant = sim.make_plant(replace(sim.plant_params, weight_kg=w))
+            return lambda: sim.set_plant(plant)
+        if action == "inject":
+            from control_core.disturbances import disturbance_from_dict
+
+            spec = op.get("disturbance")
+            d = disturbance_from_dict(spec)  # validates
+            return lambda: sim.inject(d)
+        if action == "clear_disturbances":
+            return sim.clear_disturbances
+        if action == "environment":
+            from control_core.scenario import environment_from_dict
+
+            env = environment_from_dict(op.get("environment"))
+            return lambda: sim.set_environment(env)
+        if action == "human_hold":
+            q = op.get("q_rad")
+            if q is not None:
+                q = _finite(q, "q_rad")
+                if not -math.pi <= q <= math.pi:
+                    raise CommandError("q_rad must be within ±π")
+            return lambda: sim.set_human_hold(q)
+        if action == "reset":
+            q0 = _finite(op.get("q0_rad", 0.0), "q0_rad")
+            if not self.safety.q_min_rad < q0 < self.safety.q_max_rad:
+                raise CommandError("q0_rad must be inside the position limits")
+            return lambda: self._sim_reset(sim, q0)
+        raise CommandError(f"unknown sim action {action!r}; known: weight, inject, clear_disturbances, "
+                           "environment, human_hold, reset")
+
+    def _prepare_preset(self, op: dict[str, Any], staged: dict[str, Any]) -> Callable[[], None]:
+        name = op.get("name")
+        if not isinstance(name, str):
+            raise CommandError("'name' must be a preset name")
+        try:
+            scn = get_preset(name)
+        except KeyError as exc:
+            raise CommandError(exc.args[0]) from None
+        settings = op.get("settings") or {}
+        if not isinstance(settings, dict):
+            raise CommandError("'settings' must be an object")
+        scn = apply_settings(scn, settings)
+        if scn.controller.tick_rate_hz != self.tick_rate_hz:
+            scn = replace(scn, controller=replace(scn.controller, tick_rate_hz=self.tick_rate_hz))
+        reset = bool(op.get("reset", True))
+        ref = scn.build_reference()
+        dists = scn.build_disturbances()
+        env = scn.build_environment()
+        # on hardware the environment is physical and nothing can be injected: the preset
+        # then sets the controller, reference and mode only
+        sim = self._sim() if self._is_sim else None
+        stack = ControlStack(scn.controller)
+        stack.set_reference(ref, kind=scn.mode, blend=False)
+        stack.set_mode(scn.mode)
+        plant = sim.make_plant(scn.plant) if sim is not None else None
+        staged["config"] = scn.controller
+        return lambda: self._apply_preset(scn, stack, dists, env, sim, plant, reset)
+
+    def _apply_preset(self, scn: Scenario, stack: ControlStack, dists, env, sim, plant, reset: bool) -> None:
+        if sim is not None:
+            sim.set_plant(plant)
+            sim.set_environment(env)
+            sim.clear_disturbances()
+            for d in dists.items:
+                sim.inject(d)
+            if reset:
+                self._sim_reset(sim, scn.q0_rad)
+        self.stack = stack
+        self.ref_t0 = self.t_s
+        self._set_rho_schedule(tuple(scn.rho_schedule))
+        self.preset = {"name": scn.name, "t0_s": self.t_s, "seq0": self.ticks, "scenario": scn.to_dict()}
+
+    def _sim_reset(self, sim: Any, q0: float) -> None:
+        sim.reset_state(q0)
+
+    def _set_mode(self, mode: str) -> None:
+        self.stack.set_mode(mode)
+        self.preset = None if mode == "idle" else self.preset
+
+    def _set_reference(self, ref: Reference, kind: str | None) -> None:
+        self.ref_t0 = self.t_s
+        self.stack.set_reference(ref, kind=kind)
+        self.preset = None
+
+    def _set_rho_schedule(self, sched: tuple) -> None:
+        self.rho_schedule = sched
+        self.rho_t0 = self.t_s
+        if not sched:
+            self.stack.rho_scale = 1.0
+
+    def _enable(self) -> None:
+        if self.backend.state in (BackendState.SAFE_STOPPED,):
+            self.backend.resume()
+        self.enabled = True
+
+    def _disable(self) -> None:
+        self.stack.set_mode("idle")
+        if self.backend.state == BackendState.ACTIVE:
+            self.backend.safe_stop()
+        self.enabled = False
+
+    def _clear_fault(self) -> None:
+        self.fault = 0
+        self.last_fault_reason = ""
+        self.seg.set_fault(0)
+        self.stack.set_mode("idle")
+        if self.backend.state in (BackendState.SAFE_STOPPED, BackendState.FAULTED):
+            self.backend.resume()
+        self.enabled = True
+
+    def latch(self, bits: int, reason: str) -> None:
+        """Latch fault ``bits``: safe-stop the backend and drop to idle."""
+        first = self.fault == 0
+        self.fault |= int(bits)
+        if first:
+            self.last_fault_reason = reason
+        self.seg.set_fault(self.fault)
+        self.stack.set_mode("idle")
+        if self.backend.state == BackendState.ACTIVE:
+            try:
+                self.backend.safe_stop()
+            except BackendError:
+                pass
+
+    #: ops that may run while a fault is latched
+    _FAULT_OK = ("clear_fault", "estop", "sim", "disable", "safety")
+
+    def poll_and_prepare(self) -> None:
+        """Read a new command from the block (if any), prepare it and queue it for the tick.
+
+        Runs in the command worker thread (or inline from :meth:`tick` when there is none).
+        """
+        try:
+            got = self.seg.poll_command()
+        except CommandDecodeError as exc:
+            self._ready.append((exc.version, None, ACK_INVALID, str(exc), ()))
+            return
+        if got is None:
+            return
+        version, payload = got
+        shadow = self._shadow
+        try:
+            actions = self.prepare(payload)
+        except CommandError as exc:
+            self._shadow = shadow
+            self._ready.append((version, None, exc.status, str(exc), ()))
+            return
+        except BackendError as exc:
+            self._shadow = shadow
+            self._ready.append((version, None, ACK_REFUSED, f"backend: {exc}", ()))
+            return
+        ops = payload.get("ops", [payload])
+        kinds = tuple(op.get("op") for op in ops)
+        self._ready.append((version, actions, ACK_OK, "applied", kinds))
+
+    def apply_ready(self) -> None:
+        """Apply one prepared command (cheap: objects were built beforehand); queue its ack."""
+        version, actions, status, message, kinds = self._ready.popleft()
+        if actions is not None and self.fault and any(k not in self._FAULT_OK for k in kinds):
+            # a fault latched between preparing and applying: refuse, and re-base the shadow
+            status, message, actions = ACK_REFUSED, f"refused: fault latched ({', '.join(fault_names(self.fault))})", None
+            self._shadow = {"config": self.stack.config, "safety": self.safety}
+        if actions is not None:
+            try:
+                for act in actions:
+                    act()
+            except BackendError as exc:
+                status, message = ACK_REFUSED, f"backend: {exc}"
+            else:
+                self.cmd_version = version
+        self._pending_ack = (version, status, message)
+
+    def start_worker(self, poll_s: float = 200e-6) -> None:
+        """Prepare commands in a background thread (used by :meth:`run`).
+
+        The thread drops real-time scheduling and leaves the loop's CPU (both are per-thread
+        on Linux), so that it never competes with the loop for a processor."""
+        loop_cpus = os.sched_getaffinity(0)
+
+        def work() -> None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                others = set(range(os.cpu_count() or 1)) - loop_cpus
+                if others and len(loop_cpus) == 1:
+                    os.sched_setaffinity(0, others)
+            except (OSError, AttributeError):
+                pass
+            while not self._worker_stop.is_set():
+                self.poll_and_prepare()
+                time.sleep(poll_s)
+
+        self._worker_stop.clear()
+        self._worker = threading.Thread(target=work, name="sealab-commands", daemon=True)
+        self._worker.start()
+
+    def stop_worker(self) -> None:
+        self._worker_stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=1.0)
+            self._worker = None
+
+    # -- the tick ---------------------------------------------------------------------
+    def tick(self, lateness_ns: int = 0, wake_ns: int = 0, missed: bool = False) -> None:
+        """One control period: command, read, safety, control, write, record."""
+        clock = time.monotonic_ns
+        t_start = wake_ns or clock()
+        if missed:
+            self.overruns += 1
+        self.t_s = self.ticks * self.T
+        if self._worker is None:
+            self.poll_and_prepare()
+        if self._ready:
+            self.apply_ready()
+        b = self.backend
+        stack = self.stack
+        rec = self.seg.next_record()
+        fb = None
+        try:
+            fb = b.read()
+        except BackendTimeoutError:
+            self.missed_feedback += 1
+        except BackendIOError as exc:
+            self.latch(Fault.BACKEND_IO, f"backend I/O: {exc}")
+        except BackendError as exc:
+            self.latch(Fault.BACKEND_IO, f"backend: {exc}")
+        tau_cmd = 0.0
+        tau = 0.0
+        if fb is not None:
+            q, th = fb.q_rad, fb.theta_rad
+            if not (math.isfinite(q) and math.isfinite(th)):
+                self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
+            else:
+                s = self.safety
+                if not (s.q_min_rad <= q <= s.q_max_rad):
+                    self.latch(Fault.POSITION_LIMIT, f"link angle {q:.3f} rad outside [{s.q_min_rad}, {s.q_max_rad}]")
+                elif abs(th - q) > s.deflection_max_rad:
+                    self.latch(Fault.DEFLECTION_LIMIT, f"spring deflection {th - q:.3f} rad beyond ±{s.deflection_max_rad}")
+                if self.rho_schedule:
+                    stack.rho_scale = _schedule_value(self.rho_schedule, self.t_s - self.rho_t0)
+                try:
+                    tau = stack.step(self.t_s - self.ref_t0, q, th)
+                    tau_cmd = stack.out.tau_cmd_Nm
+                except Exception as exc:  # noqa: BLE001 - any controller bug must stop safely
+                    self.latch(Fault.CONTROLLER_ERROR, f"controller: {exc!r}")
+                    tau = 0.0
+                if not math.isfinite(tau_cmd):
+                    self.latch(Fault.TORQUE_NONFINITE, "non-finite torque command")
+                    tau = 0.0
+                if self.fault or not self.enabled:
+                    tau = 0.0
+                if b.state == BackendState.ACTIVE:
+                    try:
+                        b.write(tau)
+                    except BackendTimeoutError:
+                        self.missed_feedback += 1
+                    except BackendError as exc:
+                        self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
+                        tau = 0.0
+                else:
+                    tau = 0.0
+        # -- record --------------------------------------------------------------------
+        o = stack.out
+        rec.t_ns = t_start
+        rec.t_s = self.t_s
+        rec.mode = MODE_CODES[stack.mode]
+        rec.fault = self.fault
+        rec.cmd_version = self.cmd_version
+        if fb is not None:
+            rec.q_rad = fb.q_rad
+            rec.theta_rad = fb.theta_rad
+            rec.q_true_rad = fb.q_true_rad
+            rec.theta_true_rad = fb.theta_true_rad
+            rec.tau_s_Nm = stack.k_nom * (fb.theta_rad - fb.q_rad)
+            rec.tau_dis_Nm = fb.tau_dis_Nm
+            rec.tau_s_true_Nm = fb.tau_s_true_Nm
+            rec.tau_env_Nm = fb.tau_env_Nm
+        rec.q_dot_rad_s = o.q_dot_rad_s
+        rec.theta_dot_rad_s = o.theta_dot_rad_s
+        rec.q_des_rad = o.q_des_rad
+        rec.q_des_dot_rad_s = o.q_des_dot_rad_s
+        rec.tau_s_des_Nm = o.tau_s_des_Nm
+        rec.tau_m_Nm = tau_cmd
+        rec.tau_m_applied_Nm = tau
+        rec.d2_hat_rad_s2 = o.d2
+        rec.d2_dot_hat_rad_s3 = o.d2_dot
+        rec.d2_ddot_hat_rad_s4 = o.d2_ddot
+        rec.d4_hat_rad_s2 = o.d4
+        rec.d_force_hat_rad_s2 = o.d_force
+        rec.sigma = o.sigma
+        rec.lateness_ns = min(lateness_ns, 2**31 - 1)
+        rec.overruns = self.overruns
+        rec.compute_ns = min(clock() - t_start, 2**31 - 1)
+        self.seg.commit()
+        self.ticks += 1
+        if self._pending_ack is not None:
+            v, st, msg = self._pending_ack
+            self._pending_ack = None
+            self.seg.ack_command(v, st, msg)
+
+    def run(self, *, duration_s: float | None = None, stop: Callable[[], bool] = lambda: False,
+            spin_ns: int = 150_000) -> None:
+        """Pace :meth:`tick` on the tick grid until ``stop()`` or ``duration_s``."""
+        from server.rt import LoopGc, PeriodicWaiter
+
+        period_ns = int(round(1e9 / self.tick_rate_hz))
+        waiter = PeriodicWaiter(period_ns, spin_ns=spin_ns)
+        n_max = None if duration_s is None else int(duration_s * self.tick_rate_hz)
+        gc_every = int(self.tick_rate_hz)  # collect young garbage once a second, in idle time
+        # the command worker must give the GIL back quickly when the loop wakes up
+        old_interval = sys.getswitchinterval()
+        sys.setswitchinterval(50e-6)
+        self.start_worker()
+        try:
+            with LoopGc() as gcc:
+                self.seg.set_state(WriterState.RUNNING)
+                waiter.start()
+                while not stop():
+                    tk = waiter.wait()
+                    self.tick(tk.lateness_ns, tk.wake_ns, tk.missed)
+                    if n_max is not None and self.ticks >= n_max:
+                        break
+                    if self.ticks % gc_every == 0:
+                        gcc.collect(0)
+        finally:
+            self.stop_worker()
+            sys.setswitchinterval(old_interval)
+
+
+def _finite(v: Any, name: str) -> float:
+    if isinstance(v, bool):
+        raise CommandError(f"{name} must be a number, got {v!r}")
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise CommandError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise CommandError(f"{name} must be finite, got {v!r}")
+    return f
+
+
+def _validate_schedule(pts: Any) -> tuple[tuple[float, float], ...]:
+    if not isinstance(pts, list) or len(pts) > 64:
+        raise CommandError("'points' must be a list of at most 64 [t_s, factor] pairs")
+    out = []
+    for p in pts:
+        if not (isinstance(p, (list, tuple)) and len(p) == 2):
+            raise CommandError("each point must be [t_s, factor]")
+        t, f = _finite(p[0], "t_s"), _finite(p[1], "factor")
+        if f < 0 or f > 1000:
+            raise CommandError("factor must be in [0, 1000]")
+        if out and t <= out[-1][0]:
+            raise CommandError("schedule times must increase")
+        out.append((t, f))
+    return tuple(out)
+
+
+# -- process entry point --------------------------------------------------------------
+
+def build_backend(name: str, tick_rate_hz: float, options: dict[str, Any] | None = None) -> Backend:
+    """Create (not open) the backend ``name`` with its options."""
+    opts = dict(options or {})
+    return create_backend(name, tick_rate_hz=tick_rate_hz, **opts)
+
+
+def run_process(args: argparse.Namespace) -> int:
+    """``sealab control``: create the segment, open the backend, run until SIGTERM/SIGINT."""
+    from server.rt import configure_realtime
+
+    rate = float(args.rate)
+    stop_flag = {"stop": False}
+
+    def _stop(signum, frame):  # noqa: ARG001
+        stop_flag["stop"] = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    options = json.loads(args.backend_options) if args.backend_options else {}
+    backend = build_backend(args.backend, rate, options)
+    seg = StateSegment.create(args.shm, tick_rate_hz=rate)
+    try:
+        backend.open()
+        loop = ControlLoop(backend, seg, tick_rate_hz=rate)
+        if not args.no_rt:
+            cpu = args.cpu if args.cpu is not None else (os.cpu_count() or 1) - 1
+            for w in configure_realtime(args.rt_priority, cpu):
+                print(f"sealab control: warning: {w}", file=sys.stderr)
+        print(f"sealab control: {args.backend} backend at {rate:g} Hz, shared memory {args.shm!r}, pid {os.getpid()}",
+              file=sys.stderr, flush=True)
+        loop.run(duration_s=args.duration, stop=lambda: stop_flag["stop"])
+    finally:
+        try:
+            backend.close()
+        finally:
+            seg.set_state(WriterState.STOPPED)
+            seg.close(unlink=True)
+    return 0
+
+
+def add_control_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", default="sim", help="backend name: sim, can, can-emulated")
+    p.add_argument("--backend-options", default="", help="JSON object of backend options")
+    p.add_argument("--rate", type=float, default=2000.0, help="tick rate, Hz")
+    p.add_argument("--shm", default=DEFAULT_SHM_NAME, help="shared-memory segment name")
+    p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority (if permitted)")
+    p.add_argument("--cpu", type=int, default=None, help="CPU to pin the loop to (default: the last)")
+    p.add_argument("--no-rt", action="store_true", help="no real-time scheduling or pinning")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+
+
+def register(sub: Any) -> None:
+    """Add ``sealab control`` to the CLI."""
+    p = sub.add_parser("control", help="run the 2 kHz control process (no server)")
+    add_control_arguments(p)
+    p.set_defaults(func=run_process)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="sealab control")
+    add_control_arguments(p)
+    return run_process(p.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
