@@ -118,6 +118,56 @@ class Scenario:
             "window_s": list(self.window_s) if self.window_s else None, "q0_rad": self.q0_rad,
         }
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Scenario":
+        """Inverse of :meth:`to_dict`; missing keys take the defaults.  ``controller`` and
+        ``plant`` are flat dotted-name dicts (as ``to_dict`` writes them).  Raises
+        :class:`ParameterError` naming the bad field."""
+        if not isinstance(d, dict):
+            raise ParameterError("a scenario must be an object")
+        known = {"name", "mode", "reference", "controller", "plant", "environment", "disturbances", "rho_schedule",
+                 "duration_s", "window_s", "q0_rad", "description", "claim"}
+        extra = set(d) - known
+        if extra:
+            raise ParameterError(f"unknown scenario fields {sorted(extra)}; known: {sorted(known)}")
+        ctrl = d.get("controller") or {}
+        plant = d.get("plant") or {}
+        if not isinstance(ctrl, dict) or not isinstance(plant, dict):
+            raise ParameterError("controller and plant must be objects of dotted name: value")
+        kwargs: dict[str, Any] = {}
+        for key in ("name", "mode", "description", "claim"):
+            if key in d:
+                kwargs[key] = str(d[key])
+        for key in ("reference", "environment"):
+            if key in d:
+                if not isinstance(d[key], dict):
+                    raise ParameterError(f"{key} must be an object")
+                kwargs[key] = dict(d[key])
+        if "disturbances" in d:
+            if not isinstance(d["disturbances"], list) or not all(isinstance(x, dict) for x in d["disturbances"]):
+                raise ParameterError("disturbances must be a list of objects")
+            kwargs["disturbances"] = tuple(dict(x) for x in d["disturbances"])
+        if d.get("rho_schedule"):
+            try:
+                kwargs["rho_schedule"] = tuple((float(t), float(f)) for t, f in d["rho_schedule"])
+            except (TypeError, ValueError):
+                raise ParameterError("rho_schedule must be a list of [t_s, factor]") from None
+        for key in ("duration_s", "q0_rad"):
+            if key in d:
+                try:
+                    kwargs[key] = float(d[key])
+                except (TypeError, ValueError):
+                    raise ParameterError(f"{key} must be a number") from None
+        if d.get("window_s") is not None:
+            w = d["window_s"]
+            if not (isinstance(w, (list, tuple)) and len(w) == 2):
+                raise ParameterError("window_s must be [t0_s, t1_s]")
+            kwargs["window_s"] = (float(w[0]), float(w[1]))
+        base = cls(**kwargs)
+        out = replace(base, controller=with_updates(ControllerConfig(), ctrl) if ctrl else base.controller,
+                      plant=with_updates(PlantParams(), plant) if plant else base.plant)
+        return apply_settings(out, {})  # validates the JSON parts
+
     def params(self) -> dict[str, Any]:
         """Flat dotted-name view of every settable parameter."""
         out: dict[str, Any] = {"mode": self.mode, "duration_s": self.duration_s, "q0_rad": self.q0_rad}

@@ -24,7 +24,7 @@ the answer is sent when the command frame would have been received, the processi
 passed and the answer frame itself been transmitted (the sleep may overshoot by the OS
 timer latency, never undershoot).
 
-The simulator controls of :class:`SimBackend` (``set_plant``, ``set_weight``,
+The simulator controls of :class:`SimBackend` (``make_plant``, ``set_plant``, ``set_weight``,
 ``set_environment``, ``set_human_hold``, ``inject``, ``clear_disturbances``,
 ``reset_state``, ``describe``, ``plant_params``) are available here, thread-safe, so the
 control loop can drive the emulated actuator as it drives the simulator.  Test hooks:
@@ -101,7 +101,8 @@ class DeviceStats:
     bus_bits: int = 0
     """Bits of every frame seen or sent (worst-case stuffing)."""
     reply_delays_s: list[float] = field(default_factory=list)
-    """Nominal (bus-timing) reply delay of the last answers, s (bounded list)."""
+    """Measured reply delay of each answer (command queued -> answer sent), s (timing
+    emulation only; the first 500 000)."""
 
 
 class EmulatedSeaDevice:
@@ -284,8 +285,12 @@ class EmulatedSeaDevice:
         """Simulated time, s."""
         return self.sim.t_s
 
-    def set_plant(self, params: PlantParams) -> None:
-        """See :meth:`SimBackend.set_plant`."""
+    def make_plant(self, params: PlantParams) -> Any:
+        """See :meth:`SimBackend.make_plant` (builds, does not install; no lock needed)."""
+        return self.sim.make_plant(params)
+
+    def set_plant(self, params: Any) -> None:
+        """See :meth:`SimBackend.set_plant` (``PlantParams`` or a plant from :meth:`make_plant`)."""
         with self._lock:
             self.sim.set_plant(params)
 
@@ -329,6 +334,7 @@ class EmulatedSeaDevice:
 
     # -- device thread ------------------------------------------------------------------
     def _run(self) -> None:
+        _fine_timer_slack()
         bus = self._bus
         assert bus is not None
         mono = time.monotonic
@@ -348,7 +354,9 @@ class EmulatedSeaDevice:
             if msg is not None:
                 self._handle(bus, msg, now)
                 now = mono()
-            if self._state is DeviceState.ENABLED and now - self._last_cmd_s > self._watchdog_s:
+            # the watchdog expires only when the wait for a command timed out (a slow tick of
+            # this thread must not count as a missing command: one may be queued)
+            elif self._state is DeviceState.ENABLED and now - self._last_cmd_s >= self._watchdog_s:
                 with self._lock:
                     self.stats.watchdog_trips += 1
                     self._enter_fault(FaultCode.WATCHDOG)
@@ -472,20 +480,35 @@ class EmulatedSeaDevice:
             if drop:
                 self._drop -= 1
         if timing:
-            t_fb = frame_bits(len(data)) / self.bitrate
-            t_done = max(t_rx + self.processing_delay_s, time.monotonic()) + t_fb
+            # the answer is on the bus processing_delay_s after the command was received and
+            # complete one frame time later; this thread's own latency is absorbed into that
+            t_done = max(t_rx + self.processing_delay_s + frame_bits(len(data)) / self.bitrate, time.monotonic())
             self._bus_free_s = t_done
-            delays = self.stats.reply_delays_s
-            if len(delays) < 200_000:
-                delays.append(t_done - t_tx)
             _sleep_until(t_done)
         if drop:
             self.stats.feedback_dropped += 1
         else:
             self.stats.feedback_sent += 1
             self._send(bus, self._fb_id, data)
+            if timing:
+                delays = self.stats.reply_delays_s
+                if len(delays) < 500_000:
+                    delays.append(time.monotonic() - t_tx)
         if st is not before:
             self._send_heartbeat(bus)
+
+
+def _fine_timer_slack() -> None:
+    """Ask Linux for a 1 ns timer slack on the calling thread (default 50 µs), so the
+    frame-timing sleeps end on time; silently does nothing elsewhere."""
+    try:
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
 
 
 def _sleep_until(t_s: float) -> None:

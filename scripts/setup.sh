@@ -11,6 +11,7 @@ want_test=0
 
 # -- system packages (Debian) ------------------------------------------------------------
 apt_pkgs=(rt-tests)                       # cyclictest, for `sealab bench loop`
+command -v npm >/dev/null 2>&1 || apt_pkgs+=(nodejs npm)   # the web panel's packages (uPlot)
 [ $want_test = 1 ] && apt_pkgs+=(chromium) # browser tests (Playwright drives Debian's chromium)
 missing=()
 for p in "${apt_pkgs[@]}"; do
@@ -39,5 +40,13 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || ! grep -qx "extras=$e
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".$extras"
   echo "extras=$extras" > "$stamp"
+fi
+# -- the web panel's packages (from the npm registry; no lock file is kept) ---------------
+if [ -f web/package.json ]; then
+  if [ ! -d web/node_modules ] || [ web/package.json -nt web/node_modules/.sealab-installed ]; then
+    (cd web && npm install --no-package-lock --no-audit --no-fund --loglevel=error) \
+      && touch web/node_modules/.sealab-installed \
+      || echo "setup: warning: npm install failed; the panel's plots need uPlot"
+  fi
 fi
 echo "setup: ready (.venv)"

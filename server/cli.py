@@ -191,18 +191,67 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         figures = bench_core(sweep=not args.quick)
     else:
+        import importlib
+
         from server import bench
 
-        fn = getattr(bench, f"bench_{args.what.replace('-', '_')}", None)
+        what = args.what.replace("-", "_")
+        fn = getattr(bench, f"bench_{what}", None)
         if fn is None:
-            print(f"sealab bench: unknown benchmark {args.what!r}", file=sys.stderr)
-            return 2
+            try:
+                fn = getattr(importlib.import_module(f"server.bench_{what}"), f"bench_{what}")
+            except (ImportError, AttributeError):
+                print(f"sealab bench: unknown benchmark {args.what!r}; known: {', '.join(BENCHMARKS)}", file=sys.stderr)
+                return 2
         figures = fn(args)
     if args.json:
         print(json.dumps(_json_safe(figures)))
     else:
         for k, v in figures.items():
             print(f"  {k:36s} {_fmt(v)}")
+    return 0
+
+
+BENCHMARKS = ("core", "loop", "recorder", "can", "panel", "load")
+
+
+# -- recordings -------------------------------------------------------------------------
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from server.mcap_io import RecordingError
+    from server.report import plot_report, report
+
+    try:
+        rep = report(args.file)
+        if args.plot:
+            plot_report(args.file, args.plot)
+    except (RecordingError, OSError, ValueError) as exc:
+        print(f"sealab report: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(_json_safe(rep)))
+    else:
+        print(f"{args.file}: {rep.get('name', '')} ({rep.get('mode')}, {rep.get('samples')} samples, "
+              f"{rep.get('drops')} dropped)")
+        for w in rep.get("warnings", []):
+            print(f"  warning: {w}")
+        for k, v in rep["metrics"].items():
+            print(f"  {k:20s} {_fmt(v):>12s}")
+        if args.plot:
+            print(f"figure: {args.plot}")
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from server.mcap_io import RecordingError, recover
+
+    try:
+        info = recover(args.file, args.output)
+    except (RecordingError, OSError) as exc:
+        print(f"sealab recover: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(_json_safe(info)) if args.json else
+          f"recovered {info.get('samples')} samples into {info.get('path')}")
     return 0
 
 
@@ -227,8 +276,20 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--json", action="store_true")
     w.set_defaults(func=cmd_sweep)
 
+    r = sub.add_parser("report", help="metrics and the paper-style figure of a recording")
+    r.add_argument("file", help="a .mcap recording")
+    r.add_argument("--plot", metavar="OUT.png")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_report)
+
+    rc = sub.add_parser("recover", help="turn a crashed recording into a valid, indexed file")
+    rc.add_argument("file")
+    rc.add_argument("-o", "--output", default=None, help="output path (default: FILE.recovered.mcap)")
+    rc.add_argument("--json", action="store_true")
+    rc.set_defaults(func=cmd_recover)
+
     b = sub.add_parser("bench", help="print performance figures")
-    b.add_argument("what", help="core | loop | ...")
+    b.add_argument("what", help=" | ".join(BENCHMARKS))
     b.add_argument("--seconds", type=float, default=60.0, help="duration of timed runs, s")
     b.add_argument("--quick", action="store_true", help="skip the slow parts")
     b.add_argument("--json", action="store_true")
@@ -241,9 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _registered() -> list[Callable[[Any], None]]:
     """Subcommands defined in other modules (imported here, so `sealab sim` stays light)."""
-    from server import control_process
+    from server import control_process, serve
 
-    return [control_process.register, *SUBCOMMANDS]
+    return [control_process.register, serve.register, *SUBCOMMANDS]
 
 
 #: Functions ``register(subparsers)`` that add further subcommands.

@@ -27,8 +27,9 @@ op                  fields
 ``params``          ``set``: {dotted ControllerConfig name: value} (e.g. ``position.rho_Nm``)
 ``safety``          ``set``: {SafetyLimits field: value}
 ``reference``       ``reference``: JSON reference; ``kind``: position | force (default: mode)
-``preset``          ``name``; ``settings`` (as ``sealab sim --set``); ``reset`` (sim: put
-                    the actuator at the preset's start; default true); starts the preset now
+``preset``          ``name`` or ``scenario`` (a full ``Scenario.to_dict()``); ``settings`` (as
+                    ``sealab sim --set``); ``reset`` (sim: put the actuator at the
+                    preset's start; default true); starts the experiment now
 ``rho_schedule``    ``points``: [[t_s from now, factor], ...] (empty clears)
 ``enable``          re-arm a disabled backend
 ``disable``         zero torque (backend safe stop) without a fault
@@ -137,6 +138,8 @@ class ControlLoop:
         self._ready: collections.deque = collections.deque()
         self._worker: threading.Thread | None = None
         self._worker_stop = threading.Event()
+        self._status_dirty = True
+        self._acks: collections.deque = collections.deque()
 
     # -- commands ---------------------------------------------------------------------
     def _sim(self) -> Any:
@@ -268,13 +271,16 @@ class ControlLoop:
                            "environment, human_hold, reset")
 
     def _prepare_preset(self, op: dict[str, Any], staged: dict[str, Any]) -> Callable[[], None]:
-        name = op.get("name")
-        if not isinstance(name, str):
-            raise CommandError("'name' must be a preset name")
-        try:
-            scn = get_preset(name)
-        except KeyError as exc:
-            raise CommandError(exc.args[0]) from None
+        if "scenario" in op:
+            scn = Scenario.from_dict(op["scenario"])
+        else:
+            name = op.get("name")
+            if not isinstance(name, str):
+                raise CommandError("'name' must be a preset name (or give a 'scenario')")
+            try:
+                scn = get_preset(name)
+            except KeyError as exc:
+                raise CommandError(exc.args[0]) from None
         settings = op.get("settings") or {}
         if not isinstance(settings, dict):
             raise CommandError("'settings' must be an object")
@@ -347,8 +353,48 @@ class ControlLoop:
             self.backend.resume()
         self.enabled = True
 
+    def status(self) -> dict[str, Any]:
+        """The loop's state as published in the status block (JSON-able)."""
+        st = self.stack
+        sim = None
+        if self._is_sim:
+            try:
+                sim = self._sim().describe()
+            except Exception:  # noqa: BLE001 - describing must never break the loop
+                sim = None
+        preset = None
+        if self.preset is not None:
+            preset = {k: v for k, v in self.preset.items() if k != "scenario"}
+            preset["scenario"] = self.preset["scenario"]
+        return _json_clean({
+            "pid": os.getpid(),
+            "backend": self.backend.name,
+            "backend_state": self.backend.state.value,
+            "tick_rate_hz": self.tick_rate_hz,
+            "config": flatten(st.config),
+            "mode": st.mode,
+            "enabled": self.enabled,
+            "fault": self.fault,
+            "fault_names": fault_names(self.fault),
+            "fault_reason": self.last_fault_reason,
+            "safety": flatten(self.safety),
+            "preset": preset,
+            "reference": {"position": st.position_ref.to_dict(), "force": st.force_ref.to_dict(),
+                          "t0_s": self.ref_t0},
+            "rho_scale": st.rho_scale,
+            "sim": sim,
+            "cmd_version": self.cmd_version,
+            "missed_feedback": self.missed_feedback,
+        })
+
+    def publish_status(self) -> None:
+        """Write :meth:`status` into the segment's status block."""
+        self._status_dirty = False
+        self.seg.write_status(self.status())
+
     def latch(self, bits: int, reason: str) -> None:
         """Latch fault ``bits``: safe-stop the backend and drop to idle."""
+        self._status_dirty = True
         first = self.fault == 0
         self.fault |= int(bits)
         if first:
@@ -407,6 +453,7 @@ class ControlLoop:
                 status, message = ACK_REFUSED, f"backend: {exc}"
             else:
                 self.cmd_version = version
+        self._status_dirty = True
         self._pending_ack = (version, status, message)
 
     def start_worker(self, poll_s: float = 200e-6) -> None:
@@ -426,6 +473,13 @@ class ControlLoop:
                 pass
             while not self._worker_stop.is_set():
                 self.poll_and_prepare()
+                if self._status_dirty or self._acks:
+                    acks = []
+                    while self._acks:
+                        acks.append(self._acks.popleft())
+                    self.publish_status()
+                    for ack in acks:
+                        self.seg.ack_command(*ack)
                 time.sleep(poll_s)
 
         self._worker_stop.clear()
@@ -532,9 +586,13 @@ class ControlLoop:
         self.seg.commit()
         self.ticks += 1
         if self._pending_ack is not None:
-            v, st, msg = self._pending_ack
+            ack = self._pending_ack
             self._pending_ack = None
-            self.seg.ack_command(v, st, msg)
+            if self._worker is None:  # ticked by hand (tests): publish and ack inline
+                self.publish_status()
+                self.seg.ack_command(*ack)
+            else:  # the worker publishes the new status first, then acks
+                self._acks.append(ack)
 
     def run(self, *, duration_s: float | None = None, stop: Callable[[], bool] = lambda: False,
             spin_ns: int = 150_000) -> None:
@@ -551,6 +609,7 @@ class ControlLoop:
         self.start_worker()
         try:
             with LoopGc() as gcc:
+                self.publish_status()
                 self.seg.set_state(WriterState.RUNNING)
                 waiter.start()
                 while not stop():
@@ -563,6 +622,17 @@ class ControlLoop:
         finally:
             self.stop_worker()
             sys.setswitchinterval(old_interval)
+
+
+def _json_clean(obj: Any) -> Any:
+    """NaN/inf → None (strict JSON), tuples → lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_clean(v) for v in obj]
+    return obj
 
 
 def _finite(v: Any, name: str) -> float:

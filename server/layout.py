@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-LAYOUT_VERSION: int = 1
+LAYOUT_VERSION: int = 2
 """Bump when the meaning of a field changes; adding fields is also caught by LAYOUT_HASH."""
 
 MAGIC: int = 0x5345414C41425348  # b"SEALABSH" as a big-endian integer
@@ -191,6 +191,22 @@ COMMAND_DTYPE: np.dtype = np.dtype(
 )
 
 
+STATUS_CAPACITY: int = 64 * 1024  # bytes of UTF-8 JSON
+
+STATUS_DTYPE: np.dtype = np.dtype(
+    [
+        # written by the control process under a seqlock: its configuration as JSON
+        ("seq", "u8"),  # odd while being written
+        ("version", "u8"),  # incremented on every write
+        ("length", "u4"),
+        ("payload", "u1", (STATUS_CAPACITY,)),
+    ],
+    align=True,
+)
+"""The loop's published state (configuration, mode, preset, fault reason) as JSON, so a
+(re)started server learns it without having sent it."""
+
+
 def _round_up(n: int, multiple: int = _ALIGN) -> int:
     return (n + multiple - 1) // multiple * multiple
 
@@ -198,10 +214,12 @@ def _round_up(n: int, multiple: int = _ALIGN) -> int:
 HEADER_SIZE: int = _round_up(HEADER_DTYPE.itemsize)
 CMD_OFFSET: int = HEADER_SIZE
 CMD_SIZE: int = _round_up(COMMAND_DTYPE.itemsize)
-RING_OFFSET: int = CMD_OFFSET + CMD_SIZE
+STATUS_OFFSET: int = CMD_OFFSET + CMD_SIZE
+STATUS_SIZE: int = _round_up(STATUS_DTYPE.itemsize)
+RING_OFFSET: int = STATUS_OFFSET + STATUS_SIZE
 
 LAYOUT_HASH: int = zlib.crc32(
-    repr((RECORD_DTYPE.descr, HEADER_DTYPE.descr, COMMAND_DTYPE.descr)).encode()
+    repr((RECORD_DTYPE.descr, HEADER_DTYPE.descr, COMMAND_DTYPE.descr, STATUS_DTYPE.descr)).encode()
 )
 
 

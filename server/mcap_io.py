@@ -22,13 +22,17 @@ topic                  schema (jsonschema, JSON)  content
 Why records travel in blocks: per-record JSON of noisy float64 data costs about 240 B per
 sample on disk after zstd (17 significant digits per value do not compress), against a
 budget of 150 B.  A block message is still a JSON object (``seq``, ``count``, ``t_ns``,
-``codec``, ``data``) whose ``data`` is base64 of the block's columns: for each field in
-order, the values' bit patterns as little-endian unsigned integers, delta-coded against the
-previous record (wrapping), then split into byte planes (all first bytes, all second bytes,
-...).  Slowly changing signals then leave long runs of equal high bytes that zstd removes;
-the result is exact (NaN payloads included) at about 125 B per sample.  The field list the
-block was written with is stored in the channel metadata (``fields``: JSON list of
-``[name, dtype]``), so a recording stays readable after the layout changes.
+``codec``, ``data``) whose ``data`` is base85 text (RFC 1924 alphabet: JSON-safe, 25 %
+overhead) of the block's columns: for each field in order, the values' bit patterns as
+little-endian unsigned integers, delta-coded against the previous record (wrapping), then
+split into byte planes (all first bytes, all second bytes, ...).  Slowly changing signals
+then leave long runs of equal high bytes that the chunk's zstd removes; the result is exact
+(NaN payloads included) at about 123 B per sample, and about 137 B per sample with the plot
+and transform channels (``python -m server.bench_recorder``). Foxglove plots the decimated
+``/sealab/state`` (floats rounded to :data:`PLOT_DIGITS` significant digits, times exact);
+the exact data are read back by :func:`read_recording`. The field list the block was
+written with is stored in the channel metadata (``fields``: JSON list of ``[name, dtype]``),
+so a recording stays readable after the layout changes.
 
 Time base: a message's ``publish_time`` is the record's ``t_ns`` (CLOCK_MONOTONIC, ns) and
 its ``log_time`` is the same instant on the wall clock, ``t_ns + clock_offset_ns`` with
@@ -46,7 +50,6 @@ Exceptions: :class:`RecordingError` and its subclass :class:`RecoverError`.
 
 from __future__ import annotations
 
-import base64
 import json
 import math
 import os
@@ -70,15 +73,25 @@ from server.layout import RECORD_DTYPE, RECORD_FIELDS, Field, Mode, record_json_
 __all__ = [
     "CODEC",
     "EVENT_SCHEMA_NAME",
+    "FRAME_TRANSFORM_SCHEMA",
+    "PLOT_DIGITS",
+    "RECORDS_TOPIC",
+    "STATE_TOPIC",
     "Recording",
     "RecordingError",
     "RecordingWriter",
     "RecoverError",
+    "b85decode",
+    "b85encode",
+    "block_schema",
     "decode_block",
     "encode_block",
+    "flatten_params",
     "load_recording",
     "read_recording",
     "recover",
+    "state_schema",
+    "summarize",
     "topic_for",
 ]
 
@@ -96,6 +109,9 @@ CONFIG_ATTACHMENT = "config.json"
 RESERVED_CHANNELS = frozenset({"records", "state", "mode", "fault", "recorder"})
 _CHANNEL_RE = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 _CHUNK_SIZE = 64 * 1024 * 1024  # bytes; chunks are closed by flush(), not by size
+PLOT_DIGITS = 7
+"""Significant digits of the float values on the view channels (/sealab/state, /tf/*)."""
+_PLOT_FORMAT = f"%.{PLOT_DIGITS}g"
 
 
 class RecordingError(Exception):
@@ -157,6 +173,49 @@ def encode_block(records: np.ndarray) -> bytes:
     return b"".join(parts)
 
 
+_B85_ALPHABET = (
+    b"0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz!#$%&()*+-;<=>?@^_`{|}~"
+)
+_B85 = np.frombuffer(_B85_ALPHABET, dtype=np.uint8)
+_B85_DECODE = np.full(256, 255, dtype=np.uint8)
+_B85_DECODE[_B85] = np.arange(85, dtype=np.uint8)
+
+
+def b85encode(data: bytes) -> str:
+    """Base85 (RFC 1924 alphabet, as :func:`base64.b85encode`), vectorised with numpy.
+
+    The alphabet has no ``"`` or ``\\``, so the text goes into JSON unescaped; it costs
+    25 % over the bytes (base64: 33 %) and keeps byte planes more compressible.
+    """
+    pad = (-len(data)) % 4
+    words = np.frombuffer(data + b"\0" * pad, dtype=">u4").astype(np.uint64)
+    out = np.empty((len(words), 5), dtype=np.uint8)
+    for i in range(4, -1, -1):
+        out[:, i] = _B85[words % 85]
+        words //= 85
+    text = out.tobytes()
+    return (text[: len(text) - pad] if pad else text).decode("ascii")
+
+
+def b85decode(text: str | bytes) -> bytes:
+    """Inverse of :func:`b85encode` (same result as :func:`base64.b85decode`).
+
+    Raises:
+        RecordingError: a character outside the alphabet, or a group above 2^32 − 1.
+    """
+    raw = text.encode("ascii") if isinstance(text, str) else bytes(text)
+    pad = (-len(raw)) % 5
+    digits = _B85_DECODE[np.frombuffer(raw + b"~" * pad, dtype=np.uint8)]
+    if np.any(digits == 255):
+        raise RecordingError("invalid base85 character in a record block")
+    d = digits.reshape(-1, 5).astype(np.uint64)
+    v = (((d[:, 0] * 85 + d[:, 1]) * 85 + d[:, 2]) * 85 + d[:, 3]) * 85 + d[:, 4]
+    if np.any(v > 0xFFFFFFFF):
+        raise RecordingError("base85 group out of range in a record block")
+    out = v.astype(">u4").tobytes()
+    return out[: len(out) - pad] if pad else out
+
+
 def decode_block(data: bytes, count: int, dtype: np.dtype) -> np.ndarray:
     """Inverse of :func:`encode_block`: ``count`` records of structured ``dtype``.
 
@@ -200,7 +259,7 @@ def block_schema(fields: tuple[Field, ...] = RECORD_FIELDS) -> dict[str, Any]:
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "sealab.RecordBlock",
         "description": (
-            f"Consecutive state records, lossless. data = base64 of codec {CODEC}: for each "
+            f"Consecutive state records, lossless. data = base85 of codec {CODEC}: for each "
             "field of x-sealab-fields in order, the values' little-endian bit patterns as "
             "unsigned integers, delta-coded (mod 2^bits) against the previous record, split "
             "into byte planes (byte 0 of all values, then byte 1, ...)."
@@ -211,7 +270,8 @@ def block_schema(fields: tuple[Field, ...] = RECORD_FIELDS) -> dict[str, Any]:
             "count": {"type": "integer", "description": "records in the block"},
             "t_ns": {"type": "integer", "unit": "ns", "description": "t_ns of the first record"},
             "codec": {"type": "string", "const": CODEC},
-            "data": {"type": "string", "contentEncoding": "base64"},
+            "data": {"type": "string", "contentEncoding": "base85",
+                     "description": "RFC 1924 alphabet (Python base64.b85encode)"},
         },
         "required": ["seq", "count", "t_ns", "codec", "data"],
         "x-sealab-fields": [
@@ -300,7 +360,7 @@ def _mode_name(mode: int) -> str:
 
 
 def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
-    """Flatten nested dicts to dotted names with JSON-encoded values (MCAP metadata is str→str)."""
+    """Flatten nested dicts to dotted names with JSON values (MCAP metadata is str → str)."""
     out: dict[str, str] = {}
     for key, value in params.items():
         name = f"{prefix}{key}"
@@ -353,9 +413,11 @@ class RecordingWriter:
         self._last_mode: int | None = None
         self._last_fault: int | None = None
         self._names = RECORD_DTYPE.names
+        # float fields of the plot channel: (index, rounded to PLOT_DIGITS?); times stay exact
         self._float_idx = [
-            i for i, f in enumerate(RECORD_FIELDS) if np.dtype(f.dtype).kind == "f"
+            (i, f.unit != "s") for i, f in enumerate(RECORD_FIELDS) if np.dtype(f.dtype).kind == "f"
         ]
+        self._synced = -1  # file offset at the last fsync
         self.closed = False
 
     # -- setup ------------------------------------------------------------------------
@@ -389,7 +451,8 @@ class RecordingWriter:
             {"codec": CODEC, "fields": fields_json},
         )
         self._channel(STATE_TOPIC, self._schema("sealab.State", state_schema()),
-                      {"decimation": str(self._plot_every)})
+                      {"decimation": str(self._plot_every), "significant_digits": str(PLOT_DIGITS),
+                       "note": "plot view; the exact records are on " + RECORDS_TOPIC})
         tf = self._schema("foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA)
         self._channel(TF_LINK_TOPIC, tf, {"angle": "q_true_rad, else q_rad"})
         self._channel(TF_MOTOR_TOPIC, tf, {"angle": "theta_true_rad, else theta_rad (link side)"})
@@ -464,10 +527,12 @@ class RecordingWriter:
             names = self._names
             for row in recs[seq % self._plot_every == 0].tolist():
                 vals = list(row)
-                for i in fidx:
+                for i, rounded in fidx:
                     v = vals[i]
                     if v != v or v in (math.inf, -math.inf):
                         vals[i] = None
+                    elif rounded:
+                        vals[i] = float(_PLOT_FORMAT % v)
                 self._add(STATE_TOPIC, vals[1], _json_bytes(dict(zip(names, vals))), vals[0])
         if self._tf_every:
             sel = recs[seq % self._tf_every == 0]
@@ -478,11 +543,12 @@ class RecordingWriter:
                 for topic, child, ang, z in ((TF_LINK_TOPIC, "link", q, 0.0),
                                              (TF_MOTOR_TOPIC, "motor", th, -0.1)):
                     ang = np.nan_to_num(ang)
-                    qz, qw = np.sin(ang / 2).tolist(), np.cos(ang / 2).tolist()
+                    qz = [float(_PLOT_FORMAT % v) for v in np.sin(ang / 2).tolist()]
+                    qw = [float(_PLOT_FORMAT % v) for v in np.cos(ang / 2).tolist()]
                     for s, t, a, b in zip(sel["seq"].tolist(), sel["t_ns"].tolist(), qz, qw):
-                        wall = self._wall_ns(t)
+                        sec, nsec = divmod(self._wall_ns(t), 1_000_000_000)
                         msg = {
-                            "timestamp": {"sec": wall // 1_000_000_000, "nsec": wall % 1_000_000_000},
+                            "timestamp": {"sec": sec, "nsec": nsec},
                             "parent_frame_id": "base", "child_frame_id": child,
                             "translation": {"x": 0.0, "y": 0.0, "z": z},
                             "rotation": {"x": 0.0, "y": 0.0, "z": a, "w": b},
@@ -499,7 +565,7 @@ class RecordingWriter:
             blk = recs[i : i + step]
             msg = {
                 "seq": int(blk["seq"][0]), "count": len(blk), "t_ns": int(blk["t_ns"][0]),
-                "codec": CODEC, "data": base64.b64encode(encode_block(blk)).decode(),
+                "codec": CODEC, "data": b85encode(encode_block(blk)),
             }
             self._add(RECORDS_TOPIC, int(blk["t_ns"][0]), _json_bytes(msg), int(blk["seq"][0]))
         rest = recs[end:]
@@ -526,8 +592,9 @@ class RecordingWriter:
         """Write pending records as blocks, close the chunk, flush (and fsync) the file."""
         self._write_blocks()
         self._mcap.flush()
-        if fsync:
+        if fsync and self._file.tell() != self._synced:
             os.fsync(self._file.fileno())
+            self._synced = self._file.tell()
 
     @property
     def bytes_written(self) -> int:
@@ -591,7 +658,7 @@ def _decode_blocks(blocks: list[tuple[Channel, dict[str, Any]]]) -> np.ndarray:
         dt = dtypes.get(channel.id)
         if dt is None:
             dt = dtypes[channel.id] = _dtype_of(json.loads(channel.metadata["fields"]))
-        arrays.append(decode_block(base64.b64decode(msg["data"]), int(msg["count"]), dt))
+        arrays.append(decode_block(b85decode(msg["data"]), int(msg["count"]), dt))
     if not arrays:
         return np.zeros(0, RECORD_DTYPE)
     if len({a.dtype for a in arrays}) > 1:
@@ -626,7 +693,8 @@ def load_recording(path: str | os.PathLike[str]) -> Recording:
             reader = make_reader(f)
             summary = reader.get_summary()
         except (McapError, struct.error, ValueError) as exc:
-            raise RecordingError(f"{path}: not a finished MCAP file ({exc}); try recover()") from exc
+            raise RecordingError(
+                f"{path}: not a finished MCAP file ({exc}); try recover()") from exc
         if summary is None:
             raise RecordingError(f"{path}: MCAP file has no summary; try recover()")
         blocks: list[tuple[Channel, dict[str, Any]]] = []
@@ -642,7 +710,8 @@ def load_recording(path: str | os.PathLike[str]) -> Recording:
                     events.append(ev)
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
-    config = json.loads(attachments[CONFIG_ATTACHMENT]) if CONFIG_ATTACHMENT in attachments else None
+    raw_config = attachments.get(CONFIG_ATTACHMENT)
+    config = json.loads(raw_config) if raw_config is not None else None
     return Recording(_decode_blocks(blocks), events, metadata, attachments, config, counts)
 
 

@@ -54,7 +54,7 @@ import numpy as np
 
 from server.layout import LAYOUT_HASH, LAYOUT_VERSION
 from server.mcap_io import CODEC, RecordingError, RecordingWriter, topic_for
-from server.shm import SegmentNotFound, StateSegment
+from server.shm import SegmentNotFound, ShmError, StateSegment
 
 __all__ = ["Recorder", "RecorderError", "RecorderProcess", "main"]
 
@@ -209,7 +209,6 @@ class Recorder:
         self._seg, self._writer = seg, writer
         self._bytes = writer.bytes_written
         self._state = "running"
-        self._t_open = time.monotonic()
 
     def start(self) -> None:
         """Open (see :meth:`open`) and record in a background thread until :meth:`stop`."""
@@ -338,11 +337,13 @@ class Recorder:
                     writer.flush()
                     self._bytes = writer.bytes_written
                     last_flush = now
-                if stopping and self._last_seq >= self._stop_target and got == 0:
+                if stopping and self._last_seq >= self._stop_target:
                     break
                 if got == 0:
-                    self._stop.wait(self.poll_interval_s) if not stopping else time.sleep(
-                        self.poll_interval_s)
+                    if stopping:
+                        time.sleep(self.poll_interval_s)
+                    else:
+                        self._stop.wait(self.poll_interval_s)
             clean = True
         finally:
             self._finish(writer, seg, clean)
@@ -451,7 +452,8 @@ def _stdin_loop(rec: Recorder, out: IO[str], lock: threading.Lock) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m server.recorder`` (see the module docstring)."""
-    p = argparse.ArgumentParser(prog="python -m server.recorder", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m server.recorder",
+                                description=(__doc__ or "").split("\n")[0])
     p.add_argument("--shm", required=True, help="shared-memory segment name")
     p.add_argument("--out", required=True, help="output .mcap file")
     p.add_argument("--name", default="")
@@ -478,6 +480,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _emit(out, lock, {"event": "error", "message": str(exc)})
                 return 2
             time.sleep(0.05)
+        except (ShmError, OSError) as exc:  # layout mismatch, unwritable path, ...
+            _emit(out, lock, {"event": "error", "message": f"{type(exc).__name__}: {exc}"})
+            return 2
 
     def on_signal(signum: int, _frame: object) -> None:
         rec.request_stop()

@@ -73,6 +73,9 @@ from server.layout import (
     MAGIC,
     RECORD_DTYPE,
     RING_OFFSET,
+    STATUS_CAPACITY,
+    STATUS_DTYPE,
+    STATUS_OFFSET,
     RecordStruct,
     WriterState,
     empty_records,
@@ -145,6 +148,7 @@ _H = {name: _field_offset(HEADER_DTYPE, name) for name in HEADER_DTYPE.names}
 _C = {name: CMD_OFFSET + _field_offset(COMMAND_DTYPE, name) for name in COMMAND_DTYPE.names}
 _ACK_STRIDE = ACK_DTYPE.itemsize
 _ACK = {name: _field_offset(ACK_DTYPE, name) for name in ACK_DTYPE.names}
+_S = {name: _field_offset(STATUS_DTYPE, name) for name in STATUS_DTYPE.names}
 
 
 def _untrack(shm: SharedMemory) -> None:
@@ -231,6 +235,9 @@ class StateSegment:
         self._cmd_length = ctypes.c_uint32.from_buffer(buf, _C["length"])
         self._ack_seq = ctypes.c_uint64.from_buffer(buf, _C["ack_seq"])
         self._applied_version = ctypes.c_uint64.from_buffer(buf, _C["applied_version"])
+        self._status_seq = ctypes.c_uint64.from_buffer(buf, STATUS_OFFSET + _S["seq"])
+        self._status_version = ctypes.c_uint64.from_buffer(buf, STATUS_OFFSET + _S["version"])
+        self._status_length = ctypes.c_uint32.from_buffer(buf, STATUS_OFFSET + _S["length"])
         self._capacity = int(self._header["ring_capacity"])
         self._tick_rate_hz = float(self._header["tick_rate_hz"])
         self._itemsize = RECORD_DTYPE.itemsize
@@ -569,6 +576,49 @@ class StateSegment:
             out = out[k:]
         return ReadResult(out, lost, end - 1)
 
+    # ------------------------------------------------------------------ status block
+
+    def write_status(self, status: dict[str, Any]) -> int:
+        """*Writer*: publish the loop's state as JSON (seqlock); return its version.
+
+        Raises:
+            ValueError: the JSON exceeds the block (64 KiB) or holds NaN/inf.
+        """
+        self._require_writer()
+        data = json.dumps(status, allow_nan=False, separators=(",", ":")).encode()
+        if len(data) > STATUS_CAPACITY:
+            raise ValueError(f"status is {len(data)} bytes, capacity {STATUS_CAPACITY}")
+        seq = self._status_seq.value
+        self._status_seq.value = seq + 1 + (seq & 1)  # odd
+        off = STATUS_OFFSET + _S["payload"]
+        self._buf[off : off + len(data)] = data
+        self._status_length.value = len(data)
+        version = self._status_version.value + 1
+        self._status_version.value = version
+        self._status_seq.value = self._status_seq.value + 1  # even
+        return int(version)
+
+    @property
+    def status_version(self) -> int:
+        """Version of the newest published status (0: none yet)."""
+        return int(self._status_version.value)
+
+    def read_status(self, *, retries: int = 50) -> dict[str, Any] | None:
+        """The newest published status (None if none yet or it stayed torn)."""
+        off = STATUS_OFFSET + _S["payload"]
+        for _ in range(retries):
+            s1 = self._status_seq.value
+            if s1 & 1:
+                time.sleep(20e-6)
+                continue
+            n = min(self._status_length.value, STATUS_CAPACITY)
+            data = bytes(self._buf[off : off + n])
+            if self._status_seq.value == s1:
+                if n == 0:
+                    return None
+                return json.loads(data)
+        return None
+
     # ------------------------------------------------------------------ commands
 
     def send_command(self, payload: dict[str, Any]) -> int:
@@ -751,6 +801,7 @@ class StateSegment:
         for attr in (
             "_header", "_write_count", "_heartbeat_ns", "_writer_pid", "_state", "_fault",
             "_cmd_seq", "_cmd_version", "_cmd_length", "_ack_seq", "_applied_version",
+            "_status_seq", "_status_version", "_status_length",
             "_ring_u8", "_buf",
         ):  # fmt: skip
             setattr(self, attr, None)

@@ -1,0 +1,243 @@
+"""The backend contract, written once and run against every backend: the simulator, the
+emulated CAN device, and a real CAN channel when the environment names one.
+
+Real channel: set ``SEALAB_CAN_INTERFACE`` and ``SEALAB_CAN_CHANNEL`` (optionally
+``SEALAB_CAN_BITRATE``, ``SEALAB_CAN_NODE``).  The suite then commands only zero torque on
+it.  With ``SEALAB_CAN_EMULATE=1`` it also starts an emulated device on that channel (e.g.
+``socketcan``/``vcan0``), to test a real driver stack without an actuator.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import pytest
+
+from control_core.params import SensorParams
+from hardware import Backend, BackendState, BackendStateError, Feedback, Status
+from hardware.sim import SimBackend
+
+
+@dataclass
+class Kind:
+    """How to make one backend kind and what the suite may do with it."""
+
+    make: Callable[[], Backend]
+    simulated: bool
+    """Torques other than zero may be commanded and their physics checked."""
+    applied_torque: Callable[[Backend], float]
+    """The torque the actuator applies now, N·m (after a read() following the command)."""
+
+
+def _sim_applied(b: Backend) -> float:
+    return b._tau  # type: ignore[attr-defined]  # SimBackend has no public accessor (see report)
+
+
+def _emulated_applied(b: Backend) -> float:
+    return b.device.applied_torque_Nm  # type: ignore[attr-defined]
+
+
+def _real_applied(b: Backend) -> float:
+    # a real driver reports no torque; a disabled one applies none
+    return math.nan if b.device_enabled else 0.0  # type: ignore[attr-defined]
+
+
+def _make_emulated() -> Backend:
+    from hardware.can_backend import EmulatedCanBackend
+
+    # a generous deadline: this suite checks behaviour, not real-time timing
+    return EmulatedCanBackend(feedback_timeout_s=0.1)
+
+
+def _real_kind() -> Iterator[Kind]:
+    from hardware.can_backend import CanBackend
+
+    interface = os.environ["SEALAB_CAN_INTERFACE"]
+    channel = os.environ["SEALAB_CAN_CHANNEL"]
+    bitrate = int(os.environ["SEALAB_CAN_BITRATE"]) if os.environ.get("SEALAB_CAN_BITRATE") else None
+    node = int(os.environ.get("SEALAB_CAN_NODE", "1"))
+    device = None
+    if os.environ.get("SEALAB_CAN_EMULATE") == "1":
+        from hardware.emulated_device import EmulatedSeaDevice
+
+        device = EmulatedSeaDevice(interface=interface, channel=channel, bitrate=bitrate or 1_000_000,
+                                   node_id=node).start()
+    try:
+        yield Kind(make=lambda: CanBackend(interface=interface, channel=channel, bitrate=bitrate, node_id=node,
+                                           feedback_timeout_s=0.1),
+                   simulated=False, applied_torque=_real_applied)
+    finally:
+        if device is not None:
+            device.stop()
+
+
+_REAL = bool(os.environ.get("SEALAB_CAN_INTERFACE") and os.environ.get("SEALAB_CAN_CHANNEL"))
+
+
+@pytest.fixture(params=[
+    "sim",
+    "can-emulated",
+    pytest.param("can-real", marks=pytest.mark.skipif(not _REAL, reason="set SEALAB_CAN_INTERFACE and "
+                                                      "SEALAB_CAN_CHANNEL to run the contract on a CAN channel")),
+])
+def kind(request: pytest.FixtureRequest) -> Iterator[Kind]:
+    if request.param == "sim":
+        yield Kind(make=SimBackend, simulated=True, applied_torque=_sim_applied)
+    elif request.param == "can-emulated":
+        yield Kind(make=_make_emulated, simulated=True, applied_torque=_emulated_applied)
+    else:
+        yield from _real_kind()
+
+
+@pytest.fixture
+def backend(kind: Kind) -> Iterator[Backend]:
+    b = kind.make()
+    b.open()
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+def _torque(kind: Kind) -> float:
+    return 0.5 if kind.simulated else 0.0
+
+
+def test_open_makes_backend_active_and_read_returns_feedback(backend: Backend) -> None:
+    """test that open() makes the backend ACTIVE and read() returns finite angles and time."""
+    assert backend.state is BackendState.ACTIVE and backend.is_active
+    fb = backend.read()
+    assert isinstance(fb, Feedback)
+    assert math.isfinite(fb.t_s) and math.isfinite(fb.q_rad) and math.isfinite(fb.theta_rad)
+    assert not fb.status & Status.FAULT
+
+
+def test_read_and_write_refused_before_open(kind: Kind) -> None:
+    """test that a CREATED backend refuses read(), write() and resume()."""
+    b = kind.make()
+    assert b.state is BackendState.CREATED
+    with pytest.raises(BackendStateError):
+        b.read()
+    with pytest.raises(BackendStateError):
+        b.write(0.0)
+    with pytest.raises(BackendStateError):
+        b.resume()
+    b.close()
+    assert b.state is BackendState.CLOSED
+
+
+def test_open_twice_is_refused(backend: Backend) -> None:
+    """test that opening an open backend raises BackendStateError and leaves it ACTIVE."""
+    with pytest.raises(BackendStateError):
+        backend.open()
+    assert backend.state is BackendState.ACTIVE
+
+
+def test_time_advances_every_tick(backend: Backend, kind: Kind) -> None:
+    """test that feedback time strictly increases over read/write ticks."""
+    times = []
+    for _ in range(20):
+        times.append(backend.read().t_s)
+        backend.write(_torque(kind))
+    times.append(backend.read().t_s)
+    assert all(b > a for a, b in zip(times, times[1:]))
+
+
+def test_write_rejects_non_finite_torque(backend: Backend) -> None:
+    """test that NaN or infinite torques raise ValueError and leave the backend ACTIVE."""
+    backend.read()
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError):
+            backend.write(bad)
+    assert backend.state is BackendState.ACTIVE
+    backend.write(0.0)
+    backend.read()
+
+
+def test_encoder_readings_are_whole_counts(backend: Backend, kind: Kind) -> None:
+    """test that both angles are whole multiples of the encoder resolutions."""
+    s = SensorParams()
+    for _ in range(10):
+        backend.write(_torque(kind))
+        fb = backend.read()
+        for value, res in ((fb.q_rad, s.link_resolution_rad), (fb.theta_rad, s.motor_resolution_rad)):
+            counts = value / res
+            assert abs(counts - round(counts)) < 1e-6
+
+
+def test_safe_stop_zeroes_torque_and_refuses_commands(backend: Backend, kind: Kind) -> None:
+    """test that safe_stop() zeroes the applied torque, keeps reads working and refuses writes."""
+    backend.read()
+    backend.write(_torque(kind))
+    backend.read()
+    backend.safe_stop()
+    assert backend.state is BackendState.SAFE_STOPPED
+    t0 = backend.read().t_s
+    assert kind.applied_torque(backend) == 0.0
+    with pytest.raises(BackendStateError):
+        backend.write(0.1)
+    assert backend.read().t_s > t0  # time goes on while stopped
+    assert kind.applied_torque(backend) == 0.0
+    backend.safe_stop()  # idempotent
+    assert backend.state is BackendState.SAFE_STOPPED
+
+
+def test_resume_after_safe_stop_accepts_commands(backend: Backend, kind: Kind) -> None:
+    """test that resume() makes a safe-stopped backend ACTIVE and writes work again."""
+    backend.read()
+    backend.safe_stop()
+    backend.read()
+    backend.resume()
+    assert backend.state is BackendState.ACTIVE
+    for _ in range(3):
+        backend.read()
+        backend.write(_torque(kind))
+    backend.read()
+    if kind.simulated:
+        assert kind.applied_torque(backend) == pytest.approx(_torque(kind), abs=5e-4)
+
+
+def test_resume_refused_when_active(backend: Backend) -> None:
+    """test that resume() on an ACTIVE backend raises BackendStateError."""
+    with pytest.raises(BackendStateError):
+        backend.resume()
+    assert backend.state is BackendState.ACTIVE
+
+
+def test_close_twice_is_harmless_and_refuses_io(kind: Kind) -> None:
+    """test that close() may be called twice and a closed backend refuses read and write."""
+    b = kind.make().open()
+    b.read()
+    b.close()
+    b.close()
+    assert b.state is BackendState.CLOSED
+    with pytest.raises(BackendStateError):
+        b.read()
+    with pytest.raises(BackendStateError):
+        b.write(0.0)
+    b.safe_stop()  # a no-op on a closed backend
+    with pytest.raises(BackendStateError):
+        b.open()
+
+
+def test_context_manager_opens_and_closes(kind: Kind) -> None:
+    """test that `with backend:` opens a CREATED backend and closes it on exit."""
+    b = kind.make()
+    with b as opened:
+        assert opened is b and b.state is BackendState.ACTIVE
+        b.read()
+    assert b.state is BackendState.CLOSED
+
+
+def test_positive_torque_turns_the_motor_forward(backend: Backend, kind: Kind) -> None:
+    """test that a held positive torque moves the motor angle forward (simulated backends)."""
+    if not kind.simulated:
+        pytest.skip("commands only zero torque on real hardware")
+    th0 = backend.read().theta_rad
+    for _ in range(200):
+        backend.write(1.0)
+        fb = backend.read()
+    assert fb.theta_rad > th0 + 0.01

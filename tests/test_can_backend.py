@@ -1,0 +1,427 @@
+"""Tests of the CAN backend and the emulated SEA device over python-can's real ``virtual``
+interface: handshake, the tick protocol, missing/stale frames, the device watchdog, faults,
+bus accounting, python-can configuration, and presets matching the simulator."""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from control_core.controllers import ControlStack
+from control_core.metrics import compute_metrics
+from control_core.scenario import get_preset, simulate
+from hardware import (
+    BackendInitError,
+    BackendIOError,
+    BackendState,
+    BackendStateError,
+    BackendTimeoutError,
+    Status,
+    backend_class,
+    create_backend,
+)
+from hardware.can_backend import CanBackend, EmulatedCanBackend, bus_config
+from hardware.can_protocol import (
+    DEVICE_ENABLED,
+    DeviceState,
+    FaultCode,
+    TorqueCommand,
+    decode_command,
+    encode_command,
+    frame_bits,
+)
+from hardware.emulated_device import EmulatedSeaDevice
+from hardware.sim import SimBackend
+
+SLOW_OK = 0.2  # s: feedback deadline for tests of behaviour (not of real-time timing)
+
+
+def _channel() -> str:
+    return f"test-{uuid.uuid4().hex[:10]}"
+
+
+def _wait_for(pred, timeout_s: float = 2.0) -> bool:
+    """Poll ``pred`` until true or ``timeout_s`` passes (a bounded wait, not a timing assert)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.001)
+    return pred()
+
+
+@pytest.fixture
+def emulated() -> Iterator[EmulatedCanBackend]:
+    b = EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False)
+    b.open()
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+# -- handshake and tick protocol ---------------------------------------------------------
+
+
+def test_first_read_is_the_initial_sample_like_the_simulator() -> None:
+    """test that the handshake's Initial frame is the first read() and equals SimBackend's first read."""
+    sim = SimBackend().open()
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK) as b:
+        fb, ref = b.read(), sim.read()
+        assert (fb.t_s, fb.q_rad, fb.theta_rad) == (ref.t_s, ref.q_rad, ref.theta_rad)
+        assert b.device.state is DeviceState.DISABLED  # configured, torque not yet enabled
+        assert b.device.watchdog_timeout_s == pytest.approx(0.010)
+    sim.close()
+
+
+def test_emulated_feedback_equals_the_simulator_tick_for_tick() -> None:
+    """test that with torques on the 0.5 mN·m grid the emulated loop reproduces SimBackend exactly."""
+    sim = SimBackend().open()
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False) as b:
+        for i in range(300):
+            fb, ref = b.read(), sim.read()
+            assert (fb.t_s, fb.q_rad, fb.theta_rad, fb.q_true_rad, fb.tau_s_true_Nm) == \
+                   (ref.t_s, ref.q_rad, ref.theta_rad, ref.q_true_rad, ref.tau_s_true_Nm)
+            tau = round(math.sin(i / 20.0) / 0.0005) * 0.0005
+            b.write(tau)
+            sim.write(tau)
+    sim.close()
+
+
+def test_receive_latch_reports_samples_one_tick_old() -> None:
+    """test that latch='receive' answers with the encoders latched when the command arrived."""
+    sim = SimBackend().open()
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, latch="receive") as b:
+        ref = [sim.read()]
+        got = [b.read()]
+        for _ in range(50):
+            b.write(1.0)
+            sim.write(1.0)
+            got.append(b.read())
+            ref.append(sim.read())
+    assert [g.theta_rad for g in got[1:]] == [r.theta_rad for r in ref[:-1]]
+    sim.close()
+
+
+def test_open_without_a_device_fails_with_init_error() -> None:
+    """test that open() on a silent channel raises BackendInitError after the handshake timeout."""
+    b = CanBackend(interface="virtual", channel=_channel(), handshake_timeout_s=0.05)
+    with pytest.raises(BackendInitError, match="no answer"):
+        b.open()
+    assert b.state is BackendState.CLOSED
+
+
+def test_protocol_version_mismatch_fails_open() -> None:
+    """test that a device speaking another protocol version makes open() raise BackendInitError."""
+    ch = _channel()
+    with EmulatedSeaDevice(channel=ch, protocol_version=2):
+        b = CanBackend(interface="virtual", channel=ch, handshake_timeout_s=0.3)
+        with pytest.raises(BackendInitError, match="protocol"):
+            b.open()
+
+
+def test_stale_feedback_is_counted_and_skipped(emulated: EmulatedCanBackend) -> None:
+    """test that an answer to a superseded command is counted stale and the newest is returned."""
+    emulated.read()
+    emulated.write(0.1)
+    emulated.write(0.2)  # the first command's answer is now stale
+    emulated.read()
+    assert emulated.stats.stale == 1 and emulated.stats.missed == 0
+    emulated.write(0.0)
+    emulated.read()
+    assert emulated.stats.feedback_ok == 2
+
+
+def test_one_missing_frame_raises_timeout_and_keeps_state() -> None:
+    """test that one lost answer raises BackendTimeoutError, counts a miss, and the next tick recovers."""
+    with EmulatedCanBackend(feedback_timeout_s=0.02, watchdog_timeout_s=0.5, emulate_timing=False) as b:
+        b.read()
+        b.device.drop_feedback(1)
+        b.write(0.1)
+        with pytest.raises(BackendTimeoutError):
+            b.read()
+        assert b.state is BackendState.ACTIVE
+        assert (b.stats.missed, b.stats.consecutive_missed) == (1, 1)
+        b.write(0.1)
+        b.read()
+        assert b.stats.consecutive_missed == 0 and b.stats.max_consecutive_missed == 1
+        # a loop that skips write() after a miss still gets feedback (read re-sends the command)
+        b.device.drop_feedback(1)
+        b.write(0.1)
+        with pytest.raises(BackendTimeoutError):
+            b.read()
+        b.read()
+        assert b.state is BackendState.ACTIVE
+
+
+def test_lost_feedback_burst_latches_the_fault_and_stops_safely() -> None:
+    """test that max_missed answers lost in a row raise BackendIOError, fault and safe-stop the device."""
+    with EmulatedCanBackend(feedback_timeout_s=0.02, watchdog_timeout_s=0.5, emulate_timing=False,
+                            max_missed=3) as b:
+        b.read()
+        b.write(1.0)
+        b.read()
+        assert b.device.applied_torque_Nm == pytest.approx(1.0)
+        b.device.drop_feedback(3)
+        for _ in range(2):
+            b.write(1.0)
+            with pytest.raises(BackendTimeoutError):
+                b.read()
+        b.write(1.0)
+        with pytest.raises(BackendIOError, match="3 feedback frames missing"):
+            b.read()
+        assert b.state is BackendState.FAULTED and "missing" in b.fault_reason
+        fb = b.read()  # the answer to the safe-stop command
+        assert not fb.status & DEVICE_ENABLED
+        assert b.device.state is DeviceState.DISABLED and b.device.applied_torque_Nm == 0.0
+        b.resume()
+        assert b.state is BackendState.ACTIVE
+        b.read()
+        b.write(0.5)
+        b.read()
+        assert b.device.state is DeviceState.ENABLED
+
+
+def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
+    """test that the device zeroes torque and latches WATCHDOG when commands stop, and the host faults."""
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, watchdog_timeout_s=0.005) as b:
+        b.read()
+        b.write(2.0)
+        b.read()
+        assert b.device.applied_torque_Nm == pytest.approx(2.0)
+        assert _wait_for(lambda: b.device.state is DeviceState.FAULT)  # no command for > 5 ms
+        assert b.device.applied_torque_Nm == 0.0 and b.device.fault_code is FaultCode.WATCHDOG
+        assert b.device.stats.watchdog_trips == 1
+        b.write(2.0)  # refused by the faulted device: answered with Fault + Watchdog
+        with pytest.raises(BackendIOError, match="WATCHDOG"):
+            b.read()
+        assert b.state is BackendState.FAULTED
+        assert b.read().status & Status.WATCHDOG
+        assert b.device.applied_torque_Nm == 0.0
+        b.resume()  # ClearFault
+        b.read()
+        b.write(0.5)
+        b.read()
+        assert b.device.state is DeviceState.ENABLED and b.device.applied_torque_Nm == pytest.approx(0.5)
+
+
+def test_device_stays_safe_while_disabled_without_commands(emulated: EmulatedCanBackend) -> None:
+    """test that a safe-stopped (disabled) device does not trip its watchdog when commands stop."""
+    emulated.read()
+    emulated.safe_stop()
+    emulated.read()
+    time.sleep(0.05)
+    assert emulated.device.state is DeviceState.DISABLED and emulated.device.stats.watchdog_trips == 0
+
+
+def test_estop_faults_the_backend(emulated: EmulatedCanBackend) -> None:
+    """test that an engaged estop reports ESTOP, faults the backend and blocks resume until released."""
+    emulated.read()
+    emulated.write(1.0)
+    emulated.read()
+    emulated.device.set_estop(True)
+    emulated.write(1.0)
+    with pytest.raises(BackendIOError, match="ESTOP"):
+        emulated.read()
+    assert emulated.read().status & Status.ESTOP
+    with pytest.raises(BackendStateError, match="fault"):
+        emulated.resume()
+    assert emulated.state is BackendState.FAULTED
+    emulated.device.set_estop(False)
+    emulated.resume()
+    assert emulated.state is BackendState.ACTIVE
+
+
+def test_device_torque_limit_clamps_and_reports() -> None:
+    """test that the device clamps to its own limit and sets TORQUE_LIMITED in the feedback."""
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, device_tau_max_Nm=2.0) as b:
+        b.read()
+        b.write(5.0)
+        fb = b.read()
+        assert fb.status & Status.TORQUE_LIMITED
+        assert b.device.applied_torque_Nm == pytest.approx(2.0)
+        b.write(1.0)
+        assert not b.read().status & Status.TORQUE_LIMITED
+
+
+def test_two_nodes_share_one_bus() -> None:
+    """test that node IDs keep two actuators on one channel apart."""
+    ch = _channel()
+    with EmulatedSeaDevice(channel=ch, node_id=1) as d1, EmulatedSeaDevice(channel=ch, node_id=2) as d2:
+        with CanBackend(interface="virtual", channel=ch, node_id=1, feedback_timeout_s=SLOW_OK) as b1, \
+             CanBackend(interface="virtual", channel=ch, node_id=2, feedback_timeout_s=SLOW_OK) as b2:
+            b1.read()
+            b2.read()
+            b1.write(1.0)
+            b2.write(-1.0)
+            b1.read()
+            b2.read()
+            assert d1.applied_torque_Nm == pytest.approx(1.0) and d2.applied_torque_Nm == pytest.approx(-1.0)
+            assert b1.stats.stale == b2.stats.stale == 0
+
+
+# -- timing and accounting ----------------------------------------------------------------
+
+
+def test_device_answers_after_the_frame_times_of_the_bitrate() -> None:
+    """test that each answer is sent no earlier than command + answer frame times + processing."""
+    for bitrate in (1_000_000, 250_000):
+        with EmulatedCanBackend(bitrate=bitrate, feedback_timeout_s=SLOW_OK, processing_delay_s=20e-6) as b:
+            b.read()
+            for _ in range(20):
+                b.write(0.0)
+                b.read()
+            nominal = (frame_bits(4) + frame_bits(8)) / bitrate + 20e-6
+            delays = b.device.stats.reply_delays_s
+            assert len(delays) == 20
+            assert min(delays) >= nominal - 5e-6  # clock-conversion slack; sleeps never undershoot
+
+
+def test_bus_bits_count_every_frame(emulated: EmulatedCanBackend) -> None:
+    """test that the bus-load figure counts every frame sent and received with its stuffed length."""
+    emulated.read()
+    for _ in range(100):
+        emulated.write(0.0)
+        emulated.read()
+    s = emulated.stats
+    received_8_byte = 1 + s.heartbeats + s.feedback_ok + s.stale  # Initial FB, heartbeats, answers
+    assert s.bits == frame_bits(8) + frame_bits(4) * s.commands_sent + frame_bits(8) * received_8_byte
+    assert emulated.bus_load(1.0) == pytest.approx(s.bits / 1e6)
+    assert emulated.bus_load(1.0, stuffing=False) < emulated.bus_load(1.0)
+
+
+# -- configuration and registry -------------------------------------------------------------
+
+
+def test_bus_config_uses_python_can_configuration(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """test that interface=None takes interface, channel and bitrate from python-can's configuration."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    monkeypatch.setenv("CAN_BITRATE", "500000")
+    assert bus_config() == {"interface": "virtual", "channel": "from-env", "bitrate": 500000}
+    assert bus_config(channel="mine", receive_own_messages=False)["channel"] == "mine"
+    assert bus_config("socketcan", "can0", 1_000_000, fd=False) == {
+        "interface": "socketcan", "channel": "can0", "bitrate": 1_000_000, "fd": False}
+
+
+def test_bus_config_without_any_interface_raises(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """test that no interface anywhere raises BackendInitError naming the fix."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    with pytest.raises(BackendInitError, match="CAN_INTERFACE"):
+        bus_config()
+
+
+def test_can_backend_opens_from_python_can_environment(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """test that CanBackend() with no interface finds the bus through python-can's environment variables."""
+    ch = _channel()
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", ch)
+    with EmulatedSeaDevice(channel=ch) as dev:
+        with CanBackend(feedback_timeout_s=SLOW_OK) as b:
+            b.read()
+            b.write(0.25)
+            b.read()
+            assert dev.applied_torque_Nm == pytest.approx(0.25)
+
+
+def test_registry_builds_the_can_backends() -> None:
+    """test that the lazy registry resolves 'can' and 'can-emulated' and passes tick_rate_hz."""
+    assert backend_class("can") is CanBackend
+    b = create_backend("can-emulated", tick_rate_hz=1000.0, feedback_timeout_s=SLOW_OK)
+    assert isinstance(b, EmulatedCanBackend) and b.dt_s == pytest.approx(1e-3)
+    with b:
+        b.read()
+        b.write(0.0)
+        assert b.read().t_s == pytest.approx(1e-3)
+
+
+def test_bad_parameters_raise_value_error() -> None:
+    """test that out-of-range constructor arguments raise ValueError."""
+    for kwargs in ({"node_id": 0}, {"node_id": 16}, {"tick_rate_hz": 0.0}, {"max_missed": 0},
+                   {"tau_max_Nm": 20.0}, {"watchdog_timeout_s": 0.0}):
+        with pytest.raises(ValueError):
+            CanBackend(interface="virtual", channel="unused", **kwargs)
+    with pytest.raises(ValueError):
+        EmulatedSeaDevice(latch="sometimes")
+
+
+def test_device_exposes_the_simulator_controls(emulated: EmulatedCanBackend) -> None:
+    """test that backend.device injects disturbances, sets the environment and resets like SimBackend."""
+    dev = emulated.device
+    emulated.read()
+    dev.inject({"type": "step", "torque_Nm": 0.3, "t0_s": 0.0, "t1_s": 1.0})
+    emulated.write(0.0)
+    assert emulated.read().tau_dis_Nm == pytest.approx(0.3)
+    dev.set_environment({"type": "wall", "q_wall_rad": 0.0})
+    assert dev.describe()["environment"]["type"] == "wall"
+    dev.set_weight(0.0)
+    assert dev.plant_params.weight_kg == 0.0
+    dev.clear_disturbances()
+    dev.reset_state(0.2)
+    emulated.write(0.0)
+    assert emulated.read().q_true_rad == pytest.approx(0.2, abs=1e-3)
+
+
+# -- presets over the emulated bus ---------------------------------------------------------
+
+
+def _closed_loop_over_can(name: str, duration_s: float) -> dict[str, float]:
+    """The preset ``name`` run as the control process runs it, but over the emulated CAN bus."""
+    scn = get_preset(name)
+    assert not scn.rho_schedule
+    cfg = scn.controller
+    n = int(round(duration_s / cfg.dt_s))
+    stack = ControlStack(cfg)
+    stack.set_reference(scn.build_reference(), kind=scn.mode, blend=False)
+    stack.set_mode(scn.mode)
+    t, err, tau, sat, resp = (np.zeros(n) for _ in range(5))
+    lim = scn.plant.tau_max_Nm
+    with EmulatedCanBackend(plant=scn.plant, environment=scn.environment, q0_rad=scn.q0_rad, sensors=cfg.sensors,
+                            tick_rate_hz=cfg.tick_rate_hz, feedback_timeout_s=SLOW_OK, emulate_timing=False) as b:
+        for d in scn.build_disturbances().items:
+            b.device.inject(d, relative=False)
+        for i in range(n):
+            fb = b.read()
+            ti = i * cfg.dt_s
+            u = stack.step(ti, fb.q_rad, fb.theta_rad)
+            b.write(u)
+            y = fb.q_true_rad if scn.mode == "position" else fb.tau_s_true_Nm
+            t[i], resp[i], err[i] = ti, y, stack.out.ref[0] - y
+            sent = decode_command(encode_command(TorqueCommand(torque_Nm=u, seq=0))).torque_Nm
+            tau[i] = min(max(sent, -lim), lim)  # what the plant applies
+            sat[i] = stack.out.saturated
+        assert b.stats.missed == 0
+    return compute_metrics(t, err, tau, sat.astype(bool), fs_hz=cfg.tick_rate_hz, window_s=scn.metrics_window(),
+                           step=scn.step_info(), response=resp)
+
+
+# Tolerances: the loops differ only in the torque's 0.5 mN·m quantisation on the wire (with
+# torques on that grid they agree bit for bit, see test_emulated_feedback_equals_the_simulator_
+# tick_for_tick).  A ±0.25 mN·m error in a switching (sgn) controller reorders individual
+# switches, so the chattering decorrelates while its statistics do not: observed differences
+# are ≤ 2 % on RMS/total-variation/peak figures and ≤ 3 % on the max error (one sample).
+RELATIVE_TOL = {"rms_error": 0.05, "max_error": 0.10, "rms_error_quiet": 0.05, "hf_torque_rms": 0.05,
+                "torque_tv": 0.05, "peak_torque": 0.05}
+
+
+@pytest.mark.parametrize("name", ["fig4b", "fig6a"])
+def test_presets_over_emulated_can_match_the_simulator(name: str) -> None:
+    """test that a preset run over the emulated CAN device reaches the simulator's metrics."""
+    duration_s = 4.0
+    ref = simulate(get_preset(name), duration_s=duration_s).metrics()
+    got = _closed_loop_over_can(name, duration_s)
+    for key, tol in RELATIVE_TOL.items():
+        if math.isnan(ref[key]):
+            assert math.isnan(got[key]), key
+        else:
+            assert got[key] == pytest.approx(ref[key], rel=tol), key
+    assert got["saturated_fraction"] == pytest.approx(ref["saturated_fraction"], abs=0.01)

@@ -1,0 +1,341 @@
+"""Tests of the MCAP recorder (server.recorder, server.mcap_io) with a real writer process,
+the real shared-memory ring and the mcap library's reader."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+import signal
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import MCAP0_MAGIC
+
+from server.bench_recorder import ReplayWriter
+from server.layout import RECORD_DTYPE, RECORD_FIELDS, Mode, empty_records
+from server.mcap_io import (
+    RECORDS_TOPIC,
+    STATE_TOPIC,
+    TF_LINK_TOPIC,
+    TF_MOTOR_TOPIC,
+    RecordingError,
+    b85decode,
+    b85encode,
+    block_schema,
+    decode_block,
+    encode_block,
+    load_recording,
+    read_recording,
+    recover,
+    state_schema,
+)
+from server.recorder import Recorder, RecorderError, RecorderProcess
+from server.shm import SegmentNotFound, StateSegment
+
+
+def _name() -> str:
+    return f"sealab-test-rec-{uuid.uuid4().hex[:8]}"
+
+
+def _deterministic_records(n: int) -> np.ndarray:
+    """Records whose every field is a distinct, seq-derived, non-round value (NaN included)."""
+    rec = empty_records(n)
+    k = np.arange(n)
+    rec["seq"] = k
+    rec["t_ns"] = 5_000_000_000 + k * 500_000 + (k * 7919) % 1000
+    for j, f in enumerate(RECORD_FIELDS):
+        if f.name in ("seq", "t_ns"):
+            continue
+        kind = np.dtype(f.dtype).kind
+        if kind == "f":
+            rec[f.name] = np.sin(0.001 * (j + 1) * k) * (j + 1) + 1e-3 * np.cos(0.37 * k * (j + 3))
+        elif kind == "i":
+            info = np.iinfo(np.dtype(f.dtype))
+            rec[f.name] = (k * (j + 11)) % min(int(info.max), 100_000)
+        else:
+            rec[f.name] = (k * (j + 5)) % 1000
+    rec["t_s"] = k / 2000.0
+    rec["mode"] = np.where(k < n // 3, Mode.IDLE, np.where(k < 2 * n // 3, Mode.POSITION, Mode.FORCE))
+    rec["fault"] = np.where((k > n // 2) & (k < n // 2 + 100), 4, 0)
+    rec["q_true_rad"][::97] = np.nan  # hardware-style NaNs must survive exactly
+    rec["tau_s_true_Nm"][5] = -np.inf
+    return rec
+
+
+def _assert_same_records(got: np.ndarray, want: np.ndarray) -> None:
+    assert got.dtype == want.dtype
+    assert len(got) == len(want)
+    for f in RECORD_FIELDS:
+        a, b = got[f.name], want[f.name]
+        if a.dtype.kind == "f":
+            # bit-for-bit: exact floats, NaN where NaN
+            assert np.array_equal(a.view(f"u{a.itemsize}"), b.view(f"u{b.itemsize}")), f.name
+        else:
+            assert np.array_equal(a, b), f.name
+
+
+def test_block_codec_round_trips_every_bit() -> None:
+    """test that the block codec restores every record bit for bit, odd NaNs and extremes included."""
+    rec = _deterministic_records(1001)
+    rec["q_rad"][3] = np.frombuffer(np.uint64(0x7FF8_0000_DEAD_BEEF).tobytes(), np.float64)[0]
+    rec["seq"][-1] = np.iinfo(np.uint64).max
+    rec["lateness_ns"][10] = np.iinfo(np.int32).min
+    got = decode_block(encode_block(rec), len(rec), RECORD_DTYPE)
+    _assert_same_records(got, rec)
+    assert decode_block(encode_block(rec[:0]), 0, RECORD_DTYPE).size == 0
+    with pytest.raises(RecordingError):
+        decode_block(encode_block(rec)[:-1], len(rec), RECORD_DTYPE)
+
+
+def test_base85_matches_the_standard_library() -> None:
+    """test that the numpy base85 equals base64.b85encode/b85decode for every padding length."""
+    rng = np.random.default_rng(3)
+    for n in range(0, 13):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert b85encode(data) == base64.b85encode(data).decode()
+        assert b85decode(b85encode(data)) == data
+    with pytest.raises(RecordingError):
+        b85decode('"bad"')
+
+
+def test_schemas_follow_record_fields() -> None:
+    """test that the state and block schemas list exactly the fields of RECORD_FIELDS, in order."""
+    names = [f.name for f in RECORD_FIELDS]
+    st = state_schema()
+    assert list(st["properties"]) == names
+    floats = {f.name for f in RECORD_FIELDS if np.dtype(f.dtype).kind == "f"}
+    for name, prop in st["properties"].items():
+        assert ("null" in prop["type"]) == (name in floats)
+    assert [f["name"] for f in block_schema()["x-sealab-fields"]] == names
+
+
+def test_recording_round_trips_every_sample(tmp_path: Path) -> None:
+    """test that a 3 s recording of a 2 kHz writer process holds every record, in order, exact."""
+    want = _deterministic_records(6000)
+    path = tmp_path / "rt.mcap"
+    config = {"name": "roundtrip", "mode": "position", "t0_s": 1.0}
+    with ReplayWriter(_name(), want, rate=2000.0) as w:
+        rec = Recorder(w.name, path, name="rt", notes="round trip",
+                       metadata={"plant": {"k": 200.0, "J_l": 0.01}, "controller": {"rho": 0.5}},
+                       config=config)
+        rec.start()
+        w.go()
+        rec.log_event("param", {"controller.position.rho_Nm": 0.05}, t_ns=123)
+        rec.log_event("annotation", {"text": "weight added"})
+        rec.log_event("custom_marker", {"k": 1})
+        assert w.wait_done() == 6000
+        final = rec.stop()
+    assert final["samples"] == 6000 and final["drops"] == 0 and not final["running"]
+    assert final["bytes"] == path.stat().st_size
+    # read with the mcap library directly: indexed file, every block on its channel
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert topics[RECORDS_TOPIC].message_encoding == "json"
+        assert summary.schemas[topics[STATE_TOPIC].schema_id].encoding == "jsonschema"
+        blocks = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[RECORDS_TOPIC])]
+    assert sum(b["count"] for b in blocks) == 6000
+    records, events, metadata = read_recording(path)
+    _assert_same_records(records, want)
+    by_channel: dict[str, list] = {}
+    for e in events:
+        by_channel.setdefault(e["channel"], []).append(e)
+    assert by_channel["param"][0]["payload"] == {"controller.position.rho_Nm": 0.05}
+    assert by_channel["param"][0]["t_ns"] == 123
+    assert by_channel["annotation"][0]["payload"] == {"text": "weight added"}
+    assert by_channel["custom_marker"][0]["payload"] == {"k": 1}
+    assert [e["payload"]["mode_name"] for e in by_channel["mode"]] == ["idle", "position", "force"]
+    assert [e["payload"]["seq"] for e in by_channel["mode"]] == [0, 2000, 4000]
+    assert [e["payload"]["fault"] for e in by_channel["fault"]] == [0, 4, 0]
+    assert "recorder" not in by_channel  # no drops, no notes
+    s = metadata["sealab.summary"]
+    assert (s["samples"], s["drops"], s["first_seq"], s["last_seq"]) == ("6000", "0", "0", "5999")
+    assert s["clean_stop"] == "true"
+    info = metadata["sealab.recording"]
+    assert info["name"] == "rt" and info["notes"] == "round trip" and info["host"]
+    assert info["software"].startswith("sealab ")
+    assert int(info["clock_offset_ns"]) == int(info["segment_start_time_ns"]) - int(
+        info["segment_start_monotonic_ns"])
+    assert json.loads(metadata["sealab.parameters"]["plant.k"]) == 200.0
+    assert load_recording(path).config == config
+
+
+def test_message_times_are_monotonic_plus_offset(tmp_path: Path) -> None:
+    """test that publish_time is the record's t_ns and log_time adds the header's clock offset."""
+    want = _deterministic_records(400)
+    path = tmp_path / "t.mcap"
+    with ReplayWriter(_name(), want, rate=20000.0) as w:
+        rec = Recorder(w.name, path)
+        rec.start()
+        w.go()
+        w.wait_done()
+        rec.stop()
+    offset = int(read_recording(path)[2]["sealab.recording"]["clock_offset_ns"])
+    t_by_seq = dict(zip(want["seq"].tolist(), want["t_ns"].tolist()))
+    with open(path, "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages(topics=[STATE_TOPIC, RECORDS_TOPIC]):
+            seq = json.loads(m.data)["seq"]
+            assert m.publish_time == t_by_seq[seq]
+            assert m.log_time == t_by_seq[seq] + offset
+
+
+def test_foxglove_frame_transforms_follow_the_angles(tmp_path: Path) -> None:
+    """test that /tf/link and /tf/motor are foxglove.FrameTransform JSON at 50 Hz with q and θ."""
+    want = _deterministic_records(1000)
+    path = tmp_path / "tf.mcap"
+    with ReplayWriter(_name(), want, rate=20000.0) as w:
+        rec = Recorder(w.name, path)
+        rec.start()
+        w.go()
+        w.wait_done()
+        rec.stop()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        msgs = list(reader.iter_messages(topics=[TF_LINK_TOPIC, TF_MOTOR_TOPIC]))
+    assert {s.name for s, _, _ in msgs} == {"foxglove.FrameTransform"}
+    assert {c.message_encoding for _, c, _ in msgs} == {"json"}
+    link = [json.loads(m.data) for _, c, m in msgs if c.topic == TF_LINK_TOPIC]
+    motor = [json.loads(m.data) for _, c, m in msgs if c.topic == TF_MOTOR_TOPIC]
+    assert len(link) == len(motor) == 1000 // 40
+    for i, tf in enumerate(link):
+        r = want[40 * i]
+        q = r["q_true_rad"] if math.isfinite(r["q_true_rad"]) else r["q_rad"]
+        assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("base", "link")
+        assert math.isclose(tf["rotation"]["z"], math.sin(q / 2), abs_tol=1e-6)
+        assert math.isclose(tf["rotation"]["w"], math.cos(q / 2), abs_tol=1e-6)
+    assert motor[3]["child_frame_id"] == "motor"
+    th = want[120]["theta_true_rad"]
+    assert math.isclose(motor[3]["rotation"]["z"], math.sin(th / 2), abs_tol=1e-6)
+
+
+def test_drops_are_counted_and_reported(tmp_path: Path) -> None:
+    """test that records the writer overwrote before the drain count as drops in status and file."""
+    name = _name()
+    path = tmp_path / "drops.mcap"
+    seg = StateSegment.create(name, capacity=256)
+    try:
+        rec = Recorder(name, path)
+        rec.open()  # positioned at the next record, not draining yet
+        r = seg.next_record()
+        for i in range(1000):
+            r.t_ns = 1_000_000 + i
+            r.q_rad = float(i)
+            seg.commit()
+        rec.request_stop()
+        rec.run()  # drains what is left (the newest 255), notes the 745 lost, closes
+    finally:
+        seg.close()
+    status = rec.status()
+    assert status["drops"] == 745 and status["samples"] == 255
+    records, events, metadata = read_recording(path)
+    assert records["seq"].tolist() == list(range(745, 1000))
+    assert metadata["sealab.summary"]["drops"] == "745"
+    notes = [e["payload"] for e in events if e["channel"] == "recorder"]
+    assert notes == [{"event": "drop", "kind": "ring_overrun", "after_seq": -1, "count": 745}]
+
+
+def test_log_event_rejects_bad_input(tmp_path: Path) -> None:
+    """test that log_event refuses reserved or malformed channels and non-JSON payloads."""
+    rec = Recorder("unused", tmp_path / "x.mcap")
+    for bad in ("mode", "records", "Bad-Name", ""):
+        with pytest.raises(RecordingError):
+            rec.log_event(bad, {})
+    with pytest.raises(TypeError):
+        rec.log_event("param", [1, 2])  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        rec.log_event("param", {"x": math.nan})
+    with pytest.raises(SegmentNotFound):
+        rec.start()
+    with pytest.raises(ValueError):
+        Recorder("unused", tmp_path / "y.mcap", flush_interval_s=1.0)
+
+
+def test_subprocess_recorder_stops_cleanly(tmp_path: Path) -> None:
+    """test that the subprocess form logs stdin events and closes a valid file on SIGTERM and EOF."""
+    want = _deterministic_records(3000)
+    with ReplayWriter(_name(), want, rate=4000.0) as w:
+        paths = []
+        for how in ("sigterm", "eof"):
+            path = tmp_path / f"{how}.mcap"
+            rp = RecorderProcess(w.name, path, name=how, config={"mode": "force"}, backlog=True)
+            started = rp.start()
+            assert started["running"]
+            if how == "sigterm":
+                w.go()
+            rp.log_event("command", {"mode": "force"}, t_ns=42)
+            rp._send({"op": "nonsense"})  # an error line, not a crash
+            st = rp.status()
+            assert st["path"] == str(path)
+            if how == "sigterm":
+                w.wait_done()
+                os.kill(rp.pid, signal.SIGTERM)
+                final = rp._wait_for(("stopped",), 10.0)
+                rp.proc.wait(10)
+            else:
+                final = rp.stop()
+            assert rp.proc.returncode == 0
+            assert final["samples"] == 3000 and final["drops"] == 0
+            paths.append(path)
+    for path in paths:
+        rec = load_recording(path)
+        _assert_same_records(rec.records, want)
+        assert rec.metadata["sealab.summary"]["clean_stop"] == "true"
+        assert [e["payload"] for e in rec.events if e["channel"] == "command"] == [{"mode": "force"}]
+        assert rec.config == {"mode": "force"}
+
+
+def test_subprocess_recorder_reports_missing_segment(tmp_path: Path) -> None:
+    """test that the subprocess form fails with a clear error when the segment does not exist."""
+    rp = RecorderProcess(_name(), tmp_path / "none.mcap")
+    with pytest.raises(RecorderError, match="no shared memory segment"):
+        rp.start()
+
+
+def test_recover_after_kill_keeps_all_but_the_last_half_second(tmp_path: Path) -> None:
+    """test that recover() of a SIGKILLed recorder is a valid indexed file missing ≤ 0.5 s at the end."""
+    base = _deterministic_records(4000)
+    path = tmp_path / "crash.mcap"
+    with ReplayWriter(_name(), base, rate=2000.0, loop=True) as w:
+        rp = RecorderProcess(w.name, path, name="crash")
+        rp.start()
+        w.go()
+        rp.log_event("annotation", {"text": "before the crash"})
+        time.sleep(3.0)
+        reader = StateSegment.attach(w.name)
+        try:
+            rp.kill()
+            written = reader.write_count  # records committed when the recorder died
+        finally:
+            reader.close()
+    assert path.read_bytes()[-8:] != MCAP0_MAGIC  # the crash case: no footer, no summary
+    res = recover(path)
+    out = Path(res["path"])
+    assert out == tmp_path / "crash.recovered.mcap" and not res["complete"]
+    with open(out, "rb") as f:
+        reader2 = make_reader(f)
+        summary = reader2.get_summary()
+        assert summary is not None and summary.chunk_indexes and summary.statistics.message_count
+    records, events, metadata = read_recording(out)
+    first, last = int(records["seq"][0]), int(records["seq"][-1])
+    assert records["seq"].tolist() == list(range(first, last + 1))  # contiguous
+    assert written - 1 - last <= 1000  # lost at most 0.5 s at 2 kHz
+    assert len(records) >= 3 * 2000 * 0.5  # and it did record for a while
+    want = base[records["seq"] % len(base)]
+    want["seq"] = records["seq"]
+    _assert_same_records(records, want)
+    assert metadata["sealab.summary"]["recovered"] == "true"
+    assert metadata["sealab.summary"]["samples"] == str(len(records))
+    assert metadata["sealab.recording"]["name"] == "crash"
+    assert [e["payload"] for e in events if e["channel"] == "annotation"] == [
+        {"text": "before the crash"}]
+    # recovering a finished file copies it
+    again = recover(out, tmp_path / "again.mcap")
+    assert again["complete"] and again["samples"] == len(records)

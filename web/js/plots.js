@@ -1,0 +1,436 @@
+// Live plots: one uPlot per panel, fed from a BucketRing, redrawn on requestAnimationFrame.
+//
+// Every signal is drawn as its bucket minimum and maximum (two thin lines with the band
+// between them filled), so chattering inside a bucket stays visible at any zoom.
+// Drag on a plot to zoom in time (all plots follow and the view freezes); double-click to
+// return to the live window.  Space/P pauses.
+
+import uPlot from "/vendor/uplot/uPlot.esm.js";
+import { h, fmt } from "./ui.js";
+
+/** Plot definitions: title, per-axis units, and the signals (ring names) drawn in each. */
+export const PLOTS = [
+  {
+    id: "position", title: "Link position vs reference",
+    axes: [{ scale: "rad", unit: "rad" }],
+    sigs: [
+      { name: "q_true_rad", label: "q (true)", color: "#4fc3f7", scale: "rad" },
+      { name: "q_rad", label: "q (measured)", color: "#9575cd", scale: "rad", show: false },
+      { name: "q_des_rad", label: "q_des", color: "#ffb74d", scale: "rad", dash: [6, 3] },
+    ],
+  },
+  {
+    id: "error", title: "Tracking error",
+    axes: [{ scale: "rad", unit: "rad" }, { scale: "Nm", unit: "N·m", side: 1 }],
+    sigs: [
+      { name: "e_q_rad", label: "e_q = q_des − q", color: "#e57373", scale: "rad" },
+      { name: "e_tau_s_Nm", label: "e_τs = τs,des − τs", color: "#81c784", scale: "Nm", show: false },
+    ],
+  },
+  {
+    id: "motor", title: "Motor torque (link side)",
+    axes: [{ scale: "Nm", unit: "N·m" }],
+    sigs: [
+      { name: "tau_m_applied_Nm", label: "τm applied", color: "#ba68c8", scale: "Nm" },
+      { name: "tau_m_Nm", label: "τm commanded", color: "#90a4ae", scale: "Nm", show: false },
+    ],
+  },
+  {
+    id: "spring", title: "Spring torque vs reference",
+    axes: [{ scale: "Nm", unit: "N·m" }],
+    sigs: [
+      { name: "tau_s_Nm", label: "τs (measured)", color: "#4db6ac", scale: "Nm" },
+      { name: "tau_s_true_Nm", label: "τs (true)", color: "#aed581", scale: "Nm", show: false },
+      { name: "tau_s_des_Nm", label: "τs,des", color: "#ffb74d", scale: "Nm", dash: [6, 3] },
+    ],
+  },
+  {
+    id: "dob", title: "Disturbance estimates",
+    axes: [{ scale: "acc", unit: "rad/s²" }],
+    sigs: [
+      { name: "d2_hat_rad_s2", label: "d̂2", color: "#f06292", scale: "acc" },
+      { name: "d4_hat_rad_s2", label: "d̂4", color: "#7986cb", scale: "acc" },
+      { name: "d_force_hat_rad_s2", label: "d̂F", color: "#dce775", scale: "acc", show: false },
+    ],
+  },
+  {
+    id: "timing", title: "Loop timing",
+    axes: [{ scale: "us", unit: "µs", min0: true }],
+    sigs: [
+      { name: "lateness_us", label: "lateness", color: "#ff8a65", scale: "us" },
+      { name: "compute_us", label: "compute", color: "#4dd0e1", scale: "us" },
+    ],
+  },
+];
+
+/** Record fields the plots need from the stream (derived ones are computed in main.js). */
+export const STREAM_SIGNALS = [
+  "q_rad", "q_true_rad", "q_des_rad", "tau_m_applied_Nm", "tau_m_Nm", "tau_s_Nm", "tau_s_true_Nm",
+  "tau_s_des_Nm", "d2_hat_rad_s2", "d4_hat_rad_s2", "d_force_hat_rad_s2", "lateness_ns", "compute_ns",
+];
+
+/** Add derived signals to a decoded frame (in place): tracking errors and timing in µs. */
+export function deriveSignals(frame) {
+  const B = frame.buckets;
+  const get = (n) => frame.index[n];
+  const add = (name, lo, hi) => {
+    frame.index[name] = frame.min.length;
+    frame.min.push(lo);
+    frame.max.push(hi ?? lo);
+  };
+  const mid = (n, b) => {
+    const s = get(n);
+    return s === undefined ? NaN : 0.5 * (frame.min[s][b] + frame.max[s][b]);
+  };
+  // tracking errors from bucket midpoints (the stream carries min/max per bucket only; at
+  // 2-20 ticks per bucket the midpoint difference is the error within the reference motion
+  // of one bucket)
+  const eq = new Float32Array(B);
+  const et = new Float32Array(B);
+  for (let b = 0; b < B; b++) {
+    let q = mid("q_true_rad", b);
+    if (!Number.isFinite(q)) q = mid("q_rad", b);
+    eq[b] = mid("q_des_rad", b) - q;
+    et[b] = mid("tau_s_des_Nm", b) - mid("tau_s_Nm", b);
+  }
+  add("e_q_rad", eq);
+  add("e_tau_s_Nm", et);
+  for (const [src, dst] of [["lateness_ns", "lateness_us"], ["compute_ns", "compute_us"]]) {
+    const s = get(src);
+    if (s === undefined) continue;
+    const lo = new Float32Array(B);
+    const hi = new Float32Array(B);
+    for (let b = 0; b < B; b++) { lo[b] = frame.min[s][b] * 1e-3; hi[b] = frame.max[s][b] * 1e-3; }
+    add(dst, lo, hi);
+  }
+  return frame;
+}
+
+/** Names every plot reads from the ring. */
+export const RING_SIGNALS = [...new Set(PLOTS.flatMap((p) => p.sigs.map((s) => s.name)))];
+
+function hexA(color, alpha) {
+  const a = Math.round(alpha * 255).toString(16).padStart(2, "0");
+  return color + a;
+}
+
+/** Finite [min, max] over arr[i0, i1) or null. */
+function finiteRange(arr, i0, i1, acc) {
+  let lo = acc ? acc[0] : Infinity;
+  let hi = acc ? acc[1] : -Infinity;
+  for (let i = i0; i < i1; i++) {
+    const v = arr[i];
+    if (v < lo) lo = v;   // NaN compares false both ways: skipped
+    if (v > hi) hi = v;
+  }
+  return [lo, hi];
+}
+
+function lowerBound(t, x, i0, i1) {
+  while (i0 < i1) {
+    const m = (i0 + i1) >> 1;
+    if (t[m] < x) i0 = m + 1; else i1 = m;
+  }
+  return i0;
+}
+
+class Plot {
+  constructor(def, container, owner) {
+    this.def = def;
+    this.owner = owner;
+    this.root = h("section", { class: "plot", id: `plot-${def.id}`, "aria-label": def.title });
+    this.legend = h("div", { class: "plot-legend" });
+    this.readout = h("span", { class: "plot-readout" });
+    const units = def.axes.map((a) => a.unit).join(", ");
+    this.root.append(
+      h("header", { class: "plot-head" }, h("h3", {}, def.title, h("span", { class: "unit" }, ` [${units}]`)),
+        this.legend, this.readout),
+    );
+    this.body = h("div", { class: "plot-body" });
+    this.root.append(this.body);
+    container.append(this.root);
+
+    // series: [x, (sig min, sig max)...]
+    const series = [{ label: "t", value: (u, v) => (v == null ? "–" : `${v.toFixed(3)} s`) }];
+    const bands = [];
+    this.groups = [];
+    def.sigs.forEach((s) => {
+      const show = s.show !== false;
+      const base = { scale: s.scale, stroke: s.color, width: 1, show, points: { show: false }, dash: s.dash, spanGaps: false };
+      const iMin = series.length;
+      series.push({ ...base, label: `${s.label} min` });
+      series.push({ ...base, label: `${s.label} max` });
+      bands.push({ series: [iMin + 1, iMin], fill: hexA(s.color, 0.28) });
+      this.groups.push({ sig: s, iMin, iMax: iMin + 1, show });
+    });
+    const axes = [
+      { stroke: "#9aa4b2", grid: { stroke: "#2a313c", width: 1 }, ticks: { stroke: "#2a313c" }, size: 26,
+        values: (u, vals) => vals.map((v) => `${+v.toFixed(3)}`), font: "11px system-ui" },
+    ];
+    def.axes.forEach((a) => {
+      axes.push({
+        scale: a.scale, side: a.side === 1 ? 1 : 3, stroke: "#9aa4b2", font: "11px system-ui", size: 58,
+        grid: { show: a.side !== 1, stroke: "#2a313c", width: 1 }, ticks: { stroke: "#2a313c" },
+        values: (u, vals) => vals.map((v) => fmt(v, 3)),
+        label: a.unit, labelSize: 14, labelFont: "11px system-ui",
+      });
+    });
+    const scales = { x: { time: false, auto: false } };
+    def.axes.forEach((a) => { scales[a.scale] = { auto: false }; });
+    this.empty = [new Float64Array(0), ...series.slice(1).map(() => new Float32Array(0))];
+    const opts = {
+      width: 400, height: 160,
+      series, bands, axes, scales,
+      legend: { show: false },
+      cursor: {
+        sync: { key: "sealab-live", setSeries: false },
+        drag: { x: true, y: false, setScale: false },
+        bind: { dblclick: () => null }, // our own double-click (back to live)
+        points: { show: false },
+      },
+      hooks: {
+        setSelect: [(u) => this.onSelect(u)],
+        setCursor: [(u) => this.onCursor(u)],
+      },
+    };
+    this.u = new uPlot(opts, this.empty, this.body);
+    this.u.over.addEventListener("dblclick", () => owner.resetZoom());
+    this.buildLegend();
+    this.ro = new ResizeObserver(() => this.resize());
+    this.ro.observe(this.body);
+    this.data = this.empty;
+    this.lastT = NaN;     // newest time drawn (tests read it to see the plots advance)
+    this.points = 0;      // buckets drawn in the last redraw
+  }
+
+  buildLegend() {
+    this.legendItems = this.groups.map((g) => {
+      const item = h("button", {
+        class: `legend-item${g.show ? "" : " off"}`, type: "button",
+        title: `${g.sig.name} (click to show/hide)`,
+        onclick: () => {
+          g.show = !g.show;
+          item.classList.toggle("off", !g.show);
+          this.u.batch(() => {
+            this.u.setSeries(g.iMin, { show: g.show });
+            this.u.setSeries(g.iMax, { show: g.show });
+          });
+          this.owner.dirty = true;
+        },
+      }, h("i", { style: `background:${g.sig.color}` }), g.sig.label);
+      this.legend.append(item);
+      return item;
+    });
+  }
+
+  resize() {
+    const r = this.body.getBoundingClientRect();
+    const w = Math.max(200, Math.floor(r.width));
+    const hgt = Math.max(80, Math.floor(r.height));
+    if (w !== this.u.width || hgt !== this.u.height) {
+      this.u.setSize({ width: w, height: hgt });
+      this.owner.dirty = true;
+    }
+  }
+
+  onSelect(u) {
+    const sel = u.select;
+    if (sel.width > 4) {
+      const x0 = u.posToVal(sel.left, "x");
+      const x1 = u.posToVal(sel.left + sel.width, "x");
+      this.owner.zoomTo(x0, x1);
+    }
+    u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+  }
+
+  onCursor(u) {
+    const i = u.cursor.idx;
+    if (i == null || !this.data[0].length) { this.readout.textContent = ""; return; }
+    const t = this.data[0][i];
+    const parts = [`t ${t.toFixed(3)} s`];
+    for (const g of this.groups) {
+      if (!g.show) continue;
+      const lo = this.data[g.iMin][i];
+      const hi = this.data[g.iMax][i];
+      parts.push(lo === hi ? `${g.sig.label} ${fmt(lo, 4)}` : `${g.sig.label} ${fmt(lo, 4)}…${fmt(hi, 4)}`);
+    }
+    this.readout.textContent = parts.join("  ");
+  }
+
+  /** Point the plot at arrays (views or snapshot copies) and set the scales for [x0, x1]. */
+  draw(data, x0, x1) {
+    this.data = data;
+    const t = data[0];
+    const i0 = Math.max(0, lowerBound(t, x0, 0, t.length) - 1);
+    const i1 = Math.min(t.length, lowerBound(t, x1, i0, t.length) + 1);
+    const ranges = {};
+    for (const g of this.groups) {
+      if (!g.show) continue;
+      const sc = g.sig.scale;
+      ranges[sc] = finiteRange(data[g.iMin], i0, i1, ranges[sc]);
+      ranges[sc] = finiteRange(data[g.iMax], i0, i1, ranges[sc]);
+    }
+    const u = this.u;
+    u.batch(() => {
+      u.setData(data, false);
+      u.setScale("x", { min: x0, max: x1 });
+      for (const a of this.def.axes) {
+        let [lo, hi] = ranges[a.scale] || [Infinity, -Infinity];
+        if (!(lo <= hi)) { lo = -1; hi = 1; }
+        if (a.min0) lo = Math.min(0, lo);
+        let pad = (hi - lo) * 0.06;
+        if (pad < 1e-9) pad = Math.max(Math.abs(hi) * 0.05, 1e-6);
+        u.setScale(a.scale, { min: lo - pad, max: hi + pad });
+      }
+    });
+    this.points = i1 - i0;
+    this.lastT = t.length ? t[t.length - 1] : NaN;
+  }
+}
+
+/** All live plots, their shared time window, pause/zoom state and the redraw loop. */
+export class PlotPanel {
+  /**
+   * @param {HTMLElement} container
+   * @param {import("./ring.js").BucketRing} ring
+   */
+  constructor(container, ring) {
+    this.ring = ring;
+    this.windowS = 10;
+    this.paused = false;   // user pause
+    this.zoom = null;      // {x0, x1} while zoomed (implies a frozen snapshot)
+    this.snapshot = null;  // frozen data per plot while paused or zoomed
+    this.dirty = true;
+    this.drawnVersion = -1;
+    this.plots = PLOTS.map((d) => new Plot(d, container, this));
+    this.byId = Object.fromEntries(this.plots.map((p) => [p.def.id, p]));
+    // performance figures (read by the panel's status line, the tests and server/bench_panel.py)
+    this.metrics = { fps: 0, drawMs: [], paintLatencyMs: [], redraws: 0, rafs: 0 };
+    this.pendingArrival = null;   // arrival time (performance.now) of the oldest undrawn frame
+    this.newestArrival = null;
+    this.onStateChange = () => {};
+    this._rafTimes = [];
+    this.loop = this.loop.bind(this);
+    requestAnimationFrame(this.loop);
+  }
+
+  noteFrame(arrival) {
+    if (this.pendingArrival === null) this.pendingArrival = arrival;
+    this.newestArrival = arrival;
+  }
+
+  setWindow(s) {
+    this.windowS = s;
+    this.dirty = true;
+  }
+
+  setPaused(p) {
+    this.paused = p;
+    if (p) this.freeze();
+    else if (!this.zoom) this.snapshot = null;
+    this.dirty = true;
+    this.onStateChange();
+  }
+
+  zoomTo(x0, x1) {
+    if (!(x1 > x0)) return;
+    this.freeze();
+    this.zoom = { x0, x1 };
+    this.dirty = true;
+    this.onStateChange();
+  }
+
+  resetZoom() {
+    this.zoom = null;
+    if (!this.paused) this.snapshot = null;
+    this.dirty = true;
+    this.onStateChange();
+  }
+
+  get live() {
+    return !this.paused && !this.zoom;
+  }
+
+  /** Copy the current ring content so the ring may keep filling underneath. */
+  freeze() {
+    if (this.snapshot) return;
+    this.snapshot = this.plots.map((p) => this.viewFor(p, true));
+  }
+
+  /** Arrays for one plot: the newest buckets covering the window (+1 to the left). */
+  viewFor(plot, copy = false) {
+    const ring = this.ring;
+    const n = copy ? ring.length : Math.min(ring.length, ring.countSince(ring.lastTime() - this.windowS) + 1);
+    const { from, to } = ring.span(n);
+    const out = [copy ? ring.t.slice(from, to) : ring.t.subarray(from, to)];
+    for (const g of plot.groups) {
+      const lo = ring.min[g.sig.name];
+      const hi = ring.max[g.sig.name];
+      out.push(copy ? lo.slice(from, to) : lo.subarray(from, to));
+      out.push(copy ? hi.slice(from, to) : hi.subarray(from, to));
+    }
+    return out;
+  }
+
+  redraw() {
+    const t0 = performance.now();
+    const ring = this.ring;
+    if (this.snapshot) {
+      this.plots.forEach((p, k) => {
+        const d = this.snapshot[k];
+        const tEnd = d[0].length ? d[0][d[0].length - 1] : 0;
+        const [x0, x1] = this.zoom ? [this.zoom.x0, this.zoom.x1] : [tEnd - this.windowS, tEnd];
+        p.draw(d, x0, x1);
+      });
+    } else {
+      const tEnd = ring.length ? ring.lastTime() : this.windowS;
+      for (const p of this.plots) p.draw(this.viewFor(p), tEnd - this.windowS, tEnd);
+    }
+    this.drawnVersion = ring.version;
+    this.dirty = false;
+    // uPlot commits in a microtask queued by setData: ours, queued after, runs once all drew
+    queueMicrotask(() => {
+      const t1 = performance.now();
+      const m = this.metrics;
+      m.redraws++;
+      push(m.drawMs, t1 - t0);
+      if (this.live && this.pendingArrival !== null) {
+        push(m.paintLatencyMs, t1 - this.pendingArrival);
+      }
+      this.pendingArrival = null;
+    });
+  }
+
+  loop(ts) {
+    const m = this.metrics;
+    m.rafs++;
+    const rt = this._rafTimes;
+    rt.push(ts);
+    while (rt.length && ts - rt[0] > 1000) rt.shift();
+    m.fps = rt.length > 1 ? (1000 * (rt.length - 1)) / (rt[rt.length - 1] - rt[0]) : 0;
+    if (this.dirty || (this.live && this.ring.version !== this.drawnVersion)) this.redraw();
+    requestAnimationFrame(this.loop);
+  }
+
+  /** Summary for tests and the benchmark. */
+  summary() {
+    const q = (a, p) => {
+      if (!a.length) return null;
+      const s = a.slice().sort((x, y) => x - y);
+      return s[Math.min(s.length - 1, Math.floor(p * s.length))];
+    };
+    const m = this.metrics;
+    return {
+      fps: m.fps, rafs: m.rafs, redraws: m.redraws,
+      draw_ms_p50: q(m.drawMs, 0.5), draw_ms_p95: q(m.drawMs, 0.95),
+      paint_latency_ms_p50: q(m.paintLatencyMs, 0.5), paint_latency_ms_p95: q(m.paintLatencyMs, 0.95),
+      window_s: this.windowS, live: this.live,
+      plots: Object.fromEntries(this.plots.map((p) => [p.def.id, { lastT: p.lastT, points: p.points }])),
+    };
+  }
+}
+
+function push(arr, v, n = 600) {
+  arr.push(v);
+  if (arr.length > n) arr.splice(0, arr.length - n);
+}
