@@ -14,7 +14,8 @@ One control tick (the loop calls ``read()`` then ``write()``)::
 
 A missing answer raises :class:`~hardware.errors.BackendTimeoutError` (state unchanged; keep
 calling ``write()`` — if the loop skips it, the next ``read()`` re-sends the last command and
-waits one round trip for its answer); ``max_missed`` missing in a row raise :class:`~hardware.errors.BackendIOError`, so the base class faults the backend
+waits one round trip for its answer); ``max_missed`` missing in a row raise
+:class:`~hardware.errors.BackendIOError`, so the base class faults the backend
 and safe-stops it (SEA_CMD with Enable = 0).  A device that reports a fault while the
 backend is ACTIVE (watchdog, estop) also raises BackendIOError.  While SAFE_STOPPED or
 FAULTED each ``read()`` sends a zero-torque keep-alive command, so feedback keeps flowing.
@@ -247,7 +248,8 @@ class CanBackend(Backend):
             s.tx_errors += 1
             self._count_miss()
             if s.consecutive_missed >= self.max_missed:
-                raise BackendIOError(f"{self.name}: command not sent {s.consecutive_missed} times in a row: {exc}") from exc
+                raise BackendIOError(
+                    f"{self.name}: command not sent {s.consecutive_missed} times in a row: {exc}") from exc
             raise BackendTimeoutError(f"{self.name}: command not sent: {exc}") from exc
         self._seq = seq
         self._sent_ns = time.monotonic_ns()
@@ -326,6 +328,9 @@ class CanBackend(Backend):
                 if frame.seq != expect or frame.initial:
                     s.stale += 1
                     continue
+                if not self._arrived(msg, deadline_ns):
+                    s.stale += 1  # complete on the bus only after the deadline
+                    break
                 s.feedback_ok += 1
                 s.consecutive_missed = 0
                 self._expect = None
@@ -341,6 +346,11 @@ class CanBackend(Backend):
             raise BackendIOError(f"{self.name}: {n} feedback frames missing in a row (node {self.node_id})")
         raise BackendTimeoutError(f"{self.name}: no feedback for command {expect} within "
                                   f"{self.feedback_timeout_s * 1e3:.2f} ms ({n} in a row)")
+
+    def _arrived(self, msg: can.Message, deadline_ns: int) -> bool:
+        """Whether ``msg`` is complete on the bus by ``deadline_ns`` (waiting for it if need
+        be); a real bus delivers complete frames only, so always True here."""
+        return True
 
     def _drain(self) -> None:
         while True:
@@ -516,16 +526,23 @@ class EmulatedCanBackend(CanBackend):
             tau_max_Nm=device_tau_max_Nm, latch=latch, emulate_timing=emulate_timing,
             processing_delay_s=processing_delay_s, **bus_kwargs)
         """The emulated device: simulator controls and device state."""
+        self._clock_offset_s = time.time() - time.monotonic()
         super().__init__(interface=interface, channel=self.device.channel, bitrate=bitrate, node_id=node_id,
                          tick_rate_hz=tick_rate_hz, sensors=sensors, **kwargs, **bus_kwargs)
 
-    def _bus_kwargs(self) -> dict[str, Any]:
-        kw = super()._bus_kwargs()
-        if kw.get("interface") == "virtual":
-            kw.setdefault("preserve_timestamps", False)
-        return kw
+    def _arrived(self, msg: can.Message, deadline_ns: int) -> bool:
+        """Honour the emulated device's arrival stamp (virtual bus with timing emulation):
+        wait until the frame is complete on the emulated bus, unless that is past the deadline."""
+        if not self.device._stamp:
+            return True
+        arrival_ns = int((msg.timestamp - self._clock_offset_s) * 1e9)
+        if arrival_ns > deadline_ns:
+            return False
+        _wait_until_ns(arrival_ns)
+        return True
 
     def _open(self) -> None:
+        self._clock_offset_s = time.time() - time.monotonic()
         self.device.start()
         super()._open()
 
@@ -546,6 +563,16 @@ class EmulatedCanBackend(CanBackend):
             fb.tau_dis_Nm = true.tau_dis_Nm
             fb.tau_env_Nm = true.tau_env_Nm
         return fb
+
+
+def _wait_until_ns(t_ns: int) -> None:
+    """Wait until ``time.monotonic_ns() >= t_ns``: sleep while more than 200 µs remain, then spin."""
+    while True:
+        dt = t_ns - time.monotonic_ns()
+        if dt <= 0:
+            return
+        if dt > 200_000:
+            time.sleep((dt - 150_000) * 1e-9)
 
 
 _CAN_BACKEND_KWARGS = frozenset({"tau_max_Nm", "watchdog_timeout_s", "feedback_timeout_s", "max_missed",

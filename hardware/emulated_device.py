@@ -20,9 +20,14 @@ sample a SEA_FB reports:
 
 Frame timing (``emulate_timing``): a frame of L bytes occupies the bus for
 :func:`~hardware.can_protocol.frame_bits` bit times (worst-case stuffing) at ``bitrate``;
-the answer is sent when the command frame would have been received, the processing delay
-passed and the answer frame itself been transmitted (the sleep may overshoot by the OS
-timer latency, never undershoot).
+an answer is complete on the bus when the command frame has been received, the processing
+delay passed and the answer frame itself been transmitted (and no earlier than the previous
+frame ended).  On a ``virtual`` bus the answer is sent at once, stamped with that **arrival
+time** (wall clock, ``Message.timestamp``); the receiver must not use it earlier (the
+:class:`~hardware.can_backend.EmulatedCanBackend` waits for the stamp), which keeps the
+timing exact without a second thread wake-up per tick.  On other buses (e.g. socketcan
+``vcan0``, whose kernel stamps frames itself) the device sleeps until the arrival time
+before sending (the sleep may overshoot by the OS timer latency, never undershoot).
 
 The simulator controls of :class:`SimBackend` (``make_plant``, ``set_plant``, ``set_weight``,
 ``set_environment``, ``set_human_hold``, ``inject``, ``clear_disturbances``,
@@ -147,6 +152,8 @@ class EmulatedSeaDevice:
         self.bus_kwargs = bus_kwargs
         self.latch = latch
         self.emulate_timing = emulate_timing
+        self._stamp = emulate_timing and interface == "virtual"
+        """Timing by arrival stamps (virtual bus) instead of sleeping before each answer."""
         self.processing_delay_s = float(processing_delay_s)
         self.heartbeat_period_s = float(heartbeat_period_s)
         self.protocol_version = protocol_version
@@ -185,8 +192,8 @@ class EmulatedSeaDevice:
         if self._thread is not None:
             return self
         kwargs = dict(self.bus_kwargs)
-        if self.interface == "virtual":
-            kwargs.setdefault("preserve_timestamps", False)
+        if self._stamp:
+            kwargs["preserve_timestamps"] = True  # the receiver sees our arrival stamps
         self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
         try:
             self._bus.set_filters([{"can_id": self._cmd_id, "can_mask": 0x7FF, "extended": False},
@@ -370,9 +377,12 @@ class EmulatedSeaDevice:
         self._fault = code
         self._tau_Nm = 0.0
 
-    def _send(self, bus: can.BusABC, arbitration_id: int, data: bytes) -> None:
+    def _send(self, bus: can.BusABC, arbitration_id: int, data: bytes, arrival_s: float | None = None) -> None:
         self.stats.bus_bits += frame_bits(len(data))
-        bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        # wall-clock stamp: when the frame is complete on the bus (virtual bus, see ARRIVAL)
+        msg.timestamp = time.time() if arrival_s is None else arrival_s + self._clock_offset_s
+        bus.send(msg)
 
     def _send_heartbeat(self, bus: can.BusABC) -> None:
         hb = HeartbeatFrame(state=self._state, fault_code=self._fault, token=self._token,
@@ -484,16 +494,17 @@ class EmulatedSeaDevice:
             # complete one frame time later; this thread's own latency is absorbed into that
             t_done = max(t_rx + self.processing_delay_s + frame_bits(len(data)) / self.bitrate, time.monotonic())
             self._bus_free_s = t_done
-            _sleep_until(t_done)
+            if not self._stamp:
+                _sleep_until(t_done)
         if drop:
             self.stats.feedback_dropped += 1
         else:
             self.stats.feedback_sent += 1
-            self._send(bus, self._fb_id, data)
+            self._send(bus, self._fb_id, data, t_done if timing else None)
             if timing:
                 delays = self.stats.reply_delays_s
                 if len(delays) < 500_000:
-                    delays.append(time.monotonic() - t_tx)
+                    delays.append(max(t_done, time.monotonic()) - t_tx)
         if st is not before:
             self._send_heartbeat(bus)
 

@@ -53,6 +53,7 @@ class SimBackend(Backend):
         self._ticks = 0
         self._first = True
         self.tau_dis_Nm = 0.0
+        self._env_before_hold: Environment | None = None
 
     # -- Backend hooks ----------------------------------------------------------------
     def _open(self) -> None:
@@ -92,6 +93,11 @@ class SimBackend(Backend):
 
     # -- simulator controls -------------------------------------------------------------
     @property
+    def applied_torque_Nm(self) -> float:
+        """The motor torque the simulated driver applies now (0 after a safe stop), N·m."""
+        return self._tau
+
+    @property
     def t_s(self) -> float:
         """Backend (simulated) time, s."""
         return self.plant.t_s
@@ -118,15 +124,27 @@ class SimBackend(Backend):
     def set_environment(self, env: dict | Environment) -> None:
         """Free motion, a wall or a human (JSON form, see ``environment_from_dict``)."""
         self.plant.environment = env if isinstance(env, Environment) else environment_from_dict(env)
+        self._env_before_hold = None
 
     def set_human_hold(self, q_rad: float | None) -> None:
-        """Hold the human's hand at ``q_rad`` (a dragged handle); ``None`` releases the hold
-        back to the moving target.  Creates a human environment if there is none."""
+        """Hold the human's hand at ``q_rad`` (a dragged handle); ``None`` releases it.
+
+        With a human environment the hold replaces its moving target until released.  With
+        any other environment (free motion, a wall) a hand is added for the hold and removed
+        on release, giving the previous environment back."""
         env = self.plant.environment
+        if q_rad is None:
+            if isinstance(env, Human):
+                env.hold_rad = None
+                if self._env_before_hold is not None:
+                    self.plant.environment = self._env_before_hold
+            self._env_before_hold = None
+            return
         if not isinstance(env, Human):
+            self._env_before_hold = env
             env = Human(amplitudes_rad=(), frequencies_hz=(), phases_rad=())
             self.plant.environment = env
-        env.hold_rad = None if q_rad is None else float(q_rad)
+        env.hold_rad = float(q_rad)
 
     def inject(self, spec: dict[str, Any] | Disturbance, *, relative: bool = True) -> Disturbance:
         """Add a disturbance (JSON form or object); its times count from now unless

@@ -266,10 +266,72 @@ def preview_reference(body: PreviewBody, status: dict[str, Any] | None) -> dict[
     }
 
 
+class ControlLease:
+    """Which panel holds control.  Panels identify themselves with the ``X-SEALab-Client``
+    header (and ``?client=`` on the stream); while one holds control, mutating calls from
+    other panels are refused (409) until they take over explicitly.  The emergency stop is
+    never refused.  Requests without the header (scripts) are not subject to the lease.
+    The lease ends when its panel releases it or closes its stream."""
+
+    def __init__(self) -> None:
+        self.holder: str | None = None
+        self.since: float = 0.0
+        self._lock = threading.Lock()
+
+    def check(self, client: str | None) -> str | None:
+        """None if ``client`` may act (claiming a free lease), else the refusal text."""
+        if client is None:
+            return None
+        with self._lock:
+            if self.holder is None:
+                self.holder, self.since = client, time.time()
+                return None
+            if self.holder == client:
+                return None
+            return (f"another panel holds control (since {time.strftime('%H:%M:%S', time.localtime(self.since))}); "
+                    "take over explicitly (POST /api/control/take) to act")
+
+    def take(self, client: str) -> None:
+        with self._lock:
+            self.holder, self.since = client, time.time()
+
+    def release(self, client: str) -> None:
+        with self._lock:
+            if self.holder == client:
+                self.holder = None
+
+    def describe(self, client: str | None) -> dict[str, Any]:
+        return {"holder": self.holder, "since": self.since if self.holder else None,
+                "you": client, "you_hold": client is not None and client == self.holder}
+
+
+_CLIENT_RE = __import__("re").compile(r"^[A-Za-z0-9_-]{4,64}$")
+
+
+def _client_id(value: str | None) -> str | None:
+    return value if value and _CLIENT_RE.fullmatch(value) else None
+
+
+def _same_origin(origin: str, host: str | None) -> bool:
+    from urllib.parse import urlsplit
+
+    try:
+        return urlsplit(origin).netloc == (host or "")
+    except ValueError:
+        return False
+
+
 def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_DIR,
-               recordings_dir: str | Path | None = None) -> FastAPI:
+               recordings_dir: str | Path | None = None, token: str | None = None,
+               cors_origins: tuple[str, ...] = ()) -> FastAPI:
     """The FastAPI application for ``hub``'s control process; recordings go to
-    ``recordings_dir`` (default ``recordings/`` of the checkout)."""
+    ``recordings_dir`` (default ``recordings/`` of the checkout).
+
+    Security: with a ``token`` every ``/api`` call and the stream need it (``Authorization:
+    Bearer …`` or ``?token=…``); mutating calls and the stream from another origin are
+    refused unless listed in ``cors_origins`` (CORS is closed by default); one panel holds
+    control at a time (:class:`ControlLease`)."""
+    import hmac
     from server.experiments import ExperimentRunner, experiments_router
     from server.recordings import RecordingManager, recordings_router
 
@@ -277,6 +339,43 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
                   description="Live position and force control experiments on a Series Elastic Actuator. "
                               "See docs/api.md.")
     app.state.hub = hub
+    app.state.token = token
+    app.state.lease = ControlLease()
+    app.state.cors_origins = tuple(cors_origins)
+    if cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["*"],
+                           allow_headers=["Authorization", "Content-Type", "X-SEALab-Client"])
+
+    def token_ok(headers: Any, query: Any) -> bool:
+        if not token:
+            return True
+        auth = headers.get("authorization", "")
+        given = auth[7:] if auth.lower().startswith("bearer ") else query.get("token", "")
+        return hmac.compare_digest(given.encode(), token.encode())
+
+    app.state.token_ok = token_ok
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next):
+        path = request.url.path
+        if path.startswith("/api") or path.startswith("/viser"):
+            if not token_ok(request.headers, request.query_params):
+                return JSONResponse(status_code=401, content={"detail": "a valid token is required "
+                                                              "(Authorization: Bearer <token> or ?token=)"},
+                                    headers={"WWW-Authenticate": "Bearer"})
+            mutating = request.method not in ("GET", "HEAD", "OPTIONS")
+            origin = request.headers.get("origin")
+            if mutating and origin and not _same_origin(origin, request.headers.get("host")) \
+                    and origin not in app.state.cors_origins:
+                return JSONResponse(status_code=403, content={"detail": f"cross-origin request from {origin} refused"})
+            if mutating and path.startswith("/api") and not path.startswith("/api/control") and path != "/api/estop":
+                refusal = app.state.lease.check(_client_id(request.headers.get("x-sealab-client")))
+                if refusal:
+                    return JSONResponse(status_code=409, content={"detail": refusal})
+        return await call_next(request)
+
     app.state.recordings = RecordingManager(hub, recordings_dir or REPO / "recordings")
     app.state.experiments = ExperimentRunner(hub, app.state.recordings)
     hub.listeners.append(lambda cmd: app.state.recordings.log_event("command", cmd))
@@ -415,6 +514,26 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
     def put_human(body: HumanBody, h: HubDep) -> dict[str, Any]:
         return _sim(h, {"action": "human_hold", "q_rad": body.q_rad})
 
+    @api.get("/control", tags=["control"], summary="which panel holds control")
+    def get_control(request: Request) -> dict[str, Any]:
+        return request.app.state.lease.describe(_client_id(request.headers.get("x-sealab-client")))
+
+    @api.post("/control/take", tags=["control"], summary="take control from another panel")
+    def take_control(request: Request) -> dict[str, Any]:
+        client = _client_id(request.headers.get("x-sealab-client"))
+        if client is None:
+            raise HTTPException(422, [{"loc": ["header", "x-sealab-client"], "type": "value_error",
+                                       "msg": "send X-SEALab-Client: <4–64 letters, digits, _ or ->"}])
+        request.app.state.lease.take(client)
+        return request.app.state.lease.describe(client)
+
+    @api.post("/control/release", tags=["control"], summary="give control up")
+    def release_control(request: Request) -> dict[str, Any]:
+        client = _client_id(request.headers.get("x-sealab-client"))
+        if client is not None:
+            request.app.state.lease.release(client)
+        return request.app.state.lease.describe(client)
+
     app.include_router(api)
     app.include_router(recordings_router())
     app.include_router(experiments_router())
@@ -422,8 +541,18 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
     # -- live stream -------------------------------------------------------------------
     @app.websocket("/ws/stream")
     async def stream(ws: WebSocket) -> None:
+        origin = ws.headers.get("origin")
+        if not token_ok(ws.headers, ws.query_params) or (
+                origin and not _same_origin(origin, ws.headers.get("host")) and origin not in app.state.cors_origins):
+            await ws.close(code=1008)  # policy violation: no token or a foreign origin
+            return
         await ws.accept()
-        await Streamer(app.state.hub, ws).run()
+        client = _client_id(ws.query_params.get("client"))
+        try:
+            await Streamer(app.state.hub, ws).run()
+        finally:
+            if client is not None:
+                app.state.lease.release(client)
 
     # -- viser ---------------------------------------------------------------------------
     if viser_port is not None:
@@ -529,9 +658,14 @@ class Streamer:
     async def run(self) -> None:
         recv = asyncio.create_task(self._receive())
         next_status = 0.0
+        was_alive = True
         try:
             while not recv.done():
                 t0 = time.monotonic()
+                alive = self.hub.alive()
+                if alive != was_alive:  # a dead (or restarted) control process is shown at once
+                    was_alive = alive
+                    next_status = 0.0
                 with np.errstate(all="ignore"), warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN buckets (no truth)
                     data = self.frame()

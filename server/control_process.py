@@ -127,6 +127,7 @@ class ControlLoop:
         self.overruns = 0
         self.cmd_version = 0
         self.missed_feedback = 0
+        self._last_tau = 0.0
         self._pending_ack: tuple[int, int, str] | None = None
         self.t_s = 0.0
         self.last_fault_reason = ""
@@ -518,6 +519,15 @@ class ControlLoop:
             self.latch(Fault.BACKEND_IO, f"backend: {exc}")
         tau_cmd = 0.0
         tau = 0.0
+        if fb is None and b.state == BackendState.ACTIVE and not self.fault:
+            # no feedback this tick: hold the last torque (zero-order hold) so the device's
+            # watchdog stays fed and the next read is not delayed by a missing command
+            tau = tau_cmd = self._last_tau
+            try:
+                b.write(tau)
+            except BackendError as exc:
+                self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
+                tau = 0.0
         if fb is not None:
             q, th = fb.q_rad, fb.theta_rad
             if not (math.isfinite(q) and math.isfinite(th)):
@@ -574,6 +584,7 @@ class ControlLoop:
         rec.tau_s_des_Nm = o.tau_s_des_Nm
         rec.tau_m_Nm = tau_cmd
         rec.tau_m_applied_Nm = tau
+        self._last_tau = tau
         rec.d2_hat_rad_s2 = o.d2
         rec.d2_dot_hat_rad_s3 = o.d2_dot
         rec.d2_ddot_hat_rad_s4 = o.d2_ddot

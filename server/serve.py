@@ -22,6 +22,17 @@ from typing import Any
 __all__ = ["register", "serve", "start_control_process"]
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def _free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as s:
         s.bind((host, 0))
@@ -48,46 +59,82 @@ def backend_options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
-def serve(args: argparse.Namespace) -> int:
+def _server_class():
+    import contextlib
+
     import uvicorn
 
+    class Server(uvicorn.Server):
+        """uvicorn's server, but a SIGTERM/SIGINT only stops it (uvicorn re-raises the signal
+        after shutting down, which would skip our clean-up of the control process)."""
+
+        @contextlib.contextmanager
+        def capture_signals(self):
+            previous = {s: signal.signal(s, self.handle_exit) for s in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for s, h in previous.items():
+                    signal.signal(s, h)
+
+    return Server
+
+
+def serve(args: argparse.Namespace) -> int:
     from server.app import Hub, create_app
     from server.shm import SegmentNotFound, StateSegment
 
-    proc = None
-    try:
-        existing = StateSegment.attach(args.shm)
-        running = existing.is_alive(0.5)
-        existing.close()
-    except (SegmentNotFound, Exception):  # noqa: BLE001 - absent or unreadable: start our own
-        running = False
-    if running:
-        print(f"sealab serve: reattaching to the running control process on {args.shm!r}", file=sys.stderr)
-    else:
-        proc = start_control_process(args.shm, args.backend, backend_options(args), rate_hz=args.rate)
-    hub = Hub(args.shm, backend=args.backend)
-    view = None
-    viser_port = None
-    if not args.no_viser:
-        try:
-            from server.viser_view import ViserView
+    import uvicorn
 
-            viser_port = args.viser_port or _free_port()
-            view = ViserView(hub.client, port=viser_port,
-                             set_params=lambda upd: hub.command({"op": "params", "set": upd}),
-                             set_human_hold=lambda q: hub.command({"op": "sim", "action": "human_hold", "q_rad": q}))
-            view.start()
-        except Exception as exc:  # noqa: BLE001 - the 3D view is optional
-            print(f"sealab serve: warning: 3D view unavailable: {exc}", file=sys.stderr)
-            view, viser_port = None, None
-    app = create_app(hub, viser_port=viser_port)
-    print(f"sealab serve: panel at http://{args.host}:{args.port}/  (API docs at /docs)", file=sys.stderr, flush=True)
+    # a SIGTERM during start-up must still stop what was started
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: sys.exit(0))
+    proc = view = hub = None
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+        try:
+            existing = StateSegment.attach(args.shm)
+            running = existing.is_alive(0.5)
+            existing.close()
+        except (SegmentNotFound, Exception):  # noqa: BLE001 - absent or unreadable: start our own
+            running = False
+        if running:
+            print(f"sealab serve: reattaching to the running control process on {args.shm!r}", file=sys.stderr)
+        else:
+            proc = start_control_process(args.shm, args.backend, backend_options(args), rate_hz=args.rate)
+        hub = Hub(args.shm, backend=args.backend)
+        viser_port = None
+        if not args.no_viser:
+            try:
+                from server.viser_view import ViserView
+
+                viser_port = args.viser_port or _free_port()
+                view = ViserView(hub.client, port=viser_port,
+                                 set_params=lambda upd: hub.command({"op": "params", "set": upd}),
+                                 set_human_hold=lambda q: hub.command({"op": "sim", "action": "human_hold",
+                                                                       "q_rad": q}))
+                view.start()
+                viser_port = view.port  # viser binds the next port if the asked one is taken
+            except Exception as exc:  # noqa: BLE001 - the 3D view is optional
+                print(f"sealab serve: warning: 3D view unavailable: {exc}", file=sys.stderr)
+                view, viser_port = None, None
+        token = args.token or os.environ.get("SEALAB_TOKEN") or None
+        if not _is_loopback(args.host) and not token:
+            import secrets
+
+            token = secrets.token_urlsafe(24)
+            print(f"sealab serve: binding {args.host} (not loopback): API token required; generated one: {token}",
+                  file=sys.stderr)
+        app = create_app(hub, viser_port=viser_port, token=token, cors_origins=tuple(args.cors_origin or ()),
+                         recordings_dir=args.recordings)
+        url = f"http://{args.host}:{args.port}/" + (f"?token={token}" if token else "")
+        print(f"sealab serve: panel at {url}  (API docs at /docs)", file=sys.stderr, flush=True)
+        server = _server_class()(uvicorn.Config(app, host=args.host, port=args.port, log_level="warning"))
+        server.run()
     finally:
         if view is not None:
             view.stop()
-        hub.close()
+        if hub is not None:
+            hub.close()
         if proc is not None and not args.keep_loop:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -110,6 +157,10 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viser-port", type=int, default=None, help="internal port of the 3D view (default: free port)")
     p.add_argument("--no-viser", action="store_true", help="no 3D view")
     p.add_argument("--keep-loop", action="store_true", help="leave the control process running on exit")
+    p.add_argument("--recordings", default=os.environ.get("SEALAB_RECORDINGS") or None,
+                   help="folder of the recordings (default: recordings/ of the checkout)")
+    p.add_argument("--token", default=None, help="API token (env SEALAB_TOKEN); required when not on loopback")
+    p.add_argument("--cors-origin", action="append", help="allow this browser origin (repeatable; default none)")
 
 
 def register(sub: Any) -> None:

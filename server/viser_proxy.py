@@ -16,6 +16,8 @@ What viser's client (1.1.x) needs, checked against its build:
   downstream; close codes and reasons are passed back.  Frames are binary (msgpack+zstd)
   both ways; text frames are relayed too.
 * ``GET /viser`` (no slash) redirects to ``/viser/`` so relative URLs resolve the same.
+* Browser messages asking viser for a share URL (a public tunnel) are dropped; the view
+  also hides the share button.
 
 Errors: ``502`` when viser does not answer.  A WebSocket whose upstream cannot be reached
 is accepted and closed at once with code 1011 and the reason.
@@ -28,6 +30,7 @@ import contextlib
 from typing import Any
 
 import httpx
+import msgspec
 import websockets
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
@@ -39,6 +42,16 @@ __all__ = ["viser_proxy_router"]
 _PASS_HEADERS = ("content-type", "content-encoding", "last-modified", "etag")
 #: close codes that may not be sent in a close frame (RFC 6455 §7.4.1)
 _RESERVED_CLOSE = {1005, 1006, 1015}
+
+
+def _is_share_request(data: bytes | str) -> bool:
+    """A browser's request for a viser share URL (a public tunnel to this server): dropped."""
+    if not isinstance(data, bytes) or b"ShareUrl" not in data:
+        return False
+    try:
+        return str(msgspec.msgpack.decode(data).get("type", "")).startswith("ShareUrl")
+    except Exception:  # noqa: BLE001 - not ours to judge; let viser handle it
+        return False
 
 
 def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host: str = "127.0.0.1",
@@ -101,8 +114,9 @@ def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host:
                 data: Any = msg.get("bytes")
                 if data is None:
                     data = msg.get("text")
-                if data is not None:
-                    await upstream.send(data)
+                if data is None or _is_share_request(data):
+                    continue
+                await upstream.send(data)
 
         async def upstream_to_downstream() -> None:
             with contextlib.suppress(websockets.ConnectionClosed):

@@ -178,7 +178,8 @@ class ViserView:
         self.status_text: Any = None
         self.stats = ViewStats()
         self.last_error: str = ""
-        self.last_drawn: tuple[int, float] | None = None  #: (record seq, q in rad) of the last frame
+        #: (record seq, q in rad) of the last frame; None while the link node is being updated
+        self.last_drawn: tuple[int, float] | None = None
 
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -221,6 +222,8 @@ class ViserView:
         if self.server.get_port() != self._requested_port:
             warnings.warn(f"viser port {self._requested_port} was taken; bound {self.server.get_port()}",
                           RuntimeWarning, stacklevel=2)
+        # no "share" button: it would open a public tunnel to the actuator's controls
+        self.server.gui.configure_theme(show_share_button=False, control_width="medium")
         self._read_status(force=True)
         self._build_scene()
         self._build_gui()
@@ -256,7 +259,7 @@ class ViserView:
     def _build_scene(self) -> None:
         sc = self.server.scene
         cam = self.server.initial_camera
-        cam.position = (0.32, -0.75, 0.38)
+        cam.position = (0.24, -0.52, 0.28)
         cam.look_at = (0.08, -0.05, 0.0)
         sc.world_axes.visible = False
         n = self.nodes
@@ -321,6 +324,7 @@ class ViserView:
         tau_max = float(self._config.get("tau_max_Nm", 8.0)) or 8.0
         th_drawn = q + self.spring_twist_gain * (th - q)  # rotor mark and coil share the exaggeration
         with self.server.atomic():
+            self.last_drawn = None  # a reader seeing the same tuple before and after has a matched pair
             self._set_node("link", "wxyz", _quat_about_joint(q))
             self.last_drawn = (int(rec["seq"]), q)
             self._set_node("theta", "wxyz", _quat_about_joint(th_drawn))
@@ -335,6 +339,7 @@ class ViserView:
                 self._set_node("wall", "wxyz", _quat_about_joint(float(env.get("q_wall_rad", 0.0))))
                 side = 1.0 if float(env.get("side", 1)) >= 0 else -1.0
                 self._set_node("wall_plate", "position", (0.19, 0.0, side * 0.009))
+            self._set_node("handle", "visible", self._status.get("sim") is not None)  # simulator only
             hold = self._hold_rad
             self._set_node("human_target", "visible", hold is not None)
             if hold is not None:
@@ -463,7 +468,8 @@ class ViserView:
         mode = self._status.get("mode") or _MODE_NAMES.get(int(rec["mode"]), str(int(rec["mode"])))
         fault = int(rec["fault"])
         names = self._status.get("fault_names") or []
-        fault_s = "none" if fault == 0 else f"**{', '.join(names) or hex(fault)}** {self._status.get('fault_reason', '')}"
+        reason = self._status.get("fault_reason", "")
+        fault_s = "none" if fault == 0 else f"**{', '.join(names) or hex(fault)}** {reason}"
         tau_s = _finite_or(float(rec["tau_s_Nm"]), float(rec["tau_s_true_Nm"]))
         q = _finite_or(float(rec["q_true_rad"]), float(rec["q_rad"]))
         lines = [f"mode **{mode}** · fault {fault_s}",

@@ -303,7 +303,7 @@ def test_experiment_runs_a_preset_and_returns_its_metrics(api):
     r = tc.post("/api/experiments", json={"preset": "fig6a", "duration_s": 3, "name": "exp-test"})
     assert r.status_code == 200, r.text
     run = r.json()
-    assert run["state"] == "done", run
+    assert run["state"] == "done", run["error"]
     m = run["metrics"]
     assert set(m) >= {"rms_error", "max_error", "hf_torque_rms", "torque_tv", "peak_torque", "saturated_fraction"}
     assert 0 < m["rms_error"] < 0.3

@@ -33,7 +33,7 @@ class Kind:
 
 
 def _sim_applied(b: Backend) -> float:
-    return b._tau  # type: ignore[attr-defined]  # SimBackend has no public accessor (see report)
+    return b.applied_torque_Nm
 
 
 def _emulated_applied(b: Backend) -> float:
@@ -48,8 +48,9 @@ def _real_applied(b: Backend) -> float:
 def _make_emulated() -> Backend:
     from hardware.can_backend import EmulatedCanBackend
 
-    # a generous deadline: this suite checks behaviour, not real-time timing
-    return EmulatedCanBackend(feedback_timeout_s=0.1)
+    # generous deadlines: this suite checks behaviour, not real-time timing (a loaded test
+    # machine must neither miss a frame nor trip the device watchdog)
+    return EmulatedCanBackend(feedback_timeout_s=1.0, watchdog_timeout_s=2.0)
 
 
 def _real_kind() -> Iterator[Kind]:
@@ -67,7 +68,7 @@ def _real_kind() -> Iterator[Kind]:
                                    node_id=node).start()
     try:
         yield Kind(make=lambda: CanBackend(interface=interface, channel=channel, bitrate=bitrate, node_id=node,
-                                           feedback_timeout_s=0.1),
+                                           feedback_timeout_s=1.0, watchdog_timeout_s=2.0),
                    simulated=False, applied_torque=_real_applied)
     finally:
         if device is not None:

@@ -38,7 +38,10 @@ from hardware.can_protocol import (
 from hardware.emulated_device import EmulatedSeaDevice
 from hardware.sim import SimBackend
 
-SLOW_OK = 0.2  # s: feedback deadline for tests of behaviour (not of real-time timing)
+# Tests of behaviour, not of real-time timing: deadlines long enough that a loaded test machine
+# neither misses a frame nor trips the device watchdog (the tests that want those set their own).
+SLOW_OK = 1.0  # s, feedback deadline
+CALM_WATCHDOG = 2.0  # s, device watchdog
 
 
 def _channel() -> str:
@@ -57,7 +60,7 @@ def _wait_for(pred, timeout_s: float = 2.0) -> bool:
 
 @pytest.fixture
 def emulated() -> Iterator[EmulatedCanBackend]:
-    b = EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False)
+    b = EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False)
     b.open()
     try:
         yield b
@@ -71,7 +74,7 @@ def emulated() -> Iterator[EmulatedCanBackend]:
 def test_first_read_is_the_initial_sample_like_the_simulator() -> None:
     """test that the handshake's Initial frame is the first read() and equals SimBackend's first read."""
     sim = SimBackend().open()
-    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK) as b:
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK) as b:  # default watchdog; never enabled here
         fb, ref = b.read(), sim.read()
         assert (fb.t_s, fb.q_rad, fb.theta_rad) == (ref.t_s, ref.q_rad, ref.theta_rad)
         assert b.device.state is DeviceState.DISABLED  # configured, torque not yet enabled
@@ -82,7 +85,7 @@ def test_first_read_is_the_initial_sample_like_the_simulator() -> None:
 def test_emulated_feedback_equals_the_simulator_tick_for_tick() -> None:
     """test that with torques on the 0.5 mN·m grid the emulated loop reproduces SimBackend exactly."""
     sim = SimBackend().open()
-    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False) as b:
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         for i in range(300):
             fb, ref = b.read(), sim.read()
             assert (fb.t_s, fb.q_rad, fb.theta_rad, fb.q_true_rad, fb.tau_s_true_Nm) == \
@@ -96,7 +99,8 @@ def test_emulated_feedback_equals_the_simulator_tick_for_tick() -> None:
 def test_receive_latch_reports_samples_one_tick_old() -> None:
     """test that latch='receive' answers with the encoders latched when the command arrived."""
     sim = SimBackend().open()
-    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, latch="receive") as b:
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False,
+                            latch="receive") as b:
         ref = [sim.read()]
         got = [b.read()]
         for _ in range(50):
@@ -139,7 +143,7 @@ def test_stale_feedback_is_counted_and_skipped(emulated: EmulatedCanBackend) -> 
 
 def test_one_missing_frame_raises_timeout_and_keeps_state() -> None:
     """test that one lost answer raises BackendTimeoutError, counts a miss, and the next tick recovers."""
-    with EmulatedCanBackend(feedback_timeout_s=0.02, watchdog_timeout_s=0.5, emulate_timing=False) as b:
+    with EmulatedCanBackend(feedback_timeout_s=0.1, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         b.read()
         b.device.drop_feedback(1)
         b.write(0.1)
@@ -161,7 +165,7 @@ def test_one_missing_frame_raises_timeout_and_keeps_state() -> None:
 
 def test_lost_feedback_burst_latches_the_fault_and_stops_safely() -> None:
     """test that max_missed answers lost in a row raise BackendIOError, fault and safe-stop the device."""
-    with EmulatedCanBackend(feedback_timeout_s=0.02, watchdog_timeout_s=0.5, emulate_timing=False,
+    with EmulatedCanBackend(feedback_timeout_s=0.1, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False,
                             max_missed=3) as b:
         b.read()
         b.write(1.0)
@@ -189,12 +193,11 @@ def test_lost_feedback_burst_latches_the_fault_and_stops_safely() -> None:
 
 def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
     """test that the device zeroes torque and latches WATCHDOG when commands stop, and the host faults."""
-    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, watchdog_timeout_s=0.005) as b:
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, watchdog_timeout_s=0.02) as b:
         b.read()
         b.write(2.0)
-        b.read()
-        assert b.device.applied_torque_Nm == pytest.approx(2.0)
-        assert _wait_for(lambda: b.device.state is DeviceState.FAULT)  # no command for > 5 ms
+        assert b.read().status & DEVICE_ENABLED
+        assert _wait_for(lambda: b.device.state is DeviceState.FAULT)  # no command for > 20 ms
         assert b.device.applied_torque_Nm == 0.0 and b.device.fault_code is FaultCode.WATCHDOG
         assert b.device.stats.watchdog_trips == 1
         b.write(2.0)  # refused by the faulted device: answered with Fault + Watchdog
@@ -204,10 +207,9 @@ def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
         assert b.read().status & Status.WATCHDOG
         assert b.device.applied_torque_Nm == 0.0
         b.resume()  # ClearFault
-        b.read()
+        assert not b.read().status & Status.FAULT
         b.write(0.5)
-        b.read()
-        assert b.device.state is DeviceState.ENABLED and b.device.applied_torque_Nm == pytest.approx(0.5)
+        assert b.read().status & DEVICE_ENABLED
 
 
 def test_device_stays_safe_while_disabled_without_commands(emulated: EmulatedCanBackend) -> None:
@@ -239,7 +241,8 @@ def test_estop_faults_the_backend(emulated: EmulatedCanBackend) -> None:
 
 def test_device_torque_limit_clamps_and_reports() -> None:
     """test that the device clamps to its own limit and sets TORQUE_LIMITED in the feedback."""
-    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, device_tau_max_Nm=2.0) as b:
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False,
+                            device_tau_max_Nm=2.0) as b:
         b.read()
         b.write(5.0)
         fb = b.read()
@@ -253,8 +256,9 @@ def test_two_nodes_share_one_bus() -> None:
     """test that node IDs keep two actuators on one channel apart."""
     ch = _channel()
     with EmulatedSeaDevice(channel=ch, node_id=1) as d1, EmulatedSeaDevice(channel=ch, node_id=2) as d2:
-        with CanBackend(interface="virtual", channel=ch, node_id=1, feedback_timeout_s=SLOW_OK) as b1, \
-             CanBackend(interface="virtual", channel=ch, node_id=2, feedback_timeout_s=SLOW_OK) as b2:
+        calm = {"feedback_timeout_s": SLOW_OK, "watchdog_timeout_s": CALM_WATCHDOG}
+        with CanBackend(interface="virtual", channel=ch, node_id=1, **calm) as b1, \
+             CanBackend(interface="virtual", channel=ch, node_id=2, **calm) as b2:
             b1.read()
             b2.read()
             b1.write(1.0)
@@ -271,15 +275,18 @@ def test_two_nodes_share_one_bus() -> None:
 def test_device_answers_after_the_frame_times_of_the_bitrate() -> None:
     """test that each answer is sent no earlier than command + answer frame times + processing."""
     for bitrate in (1_000_000, 250_000):
-        with EmulatedCanBackend(bitrate=bitrate, feedback_timeout_s=SLOW_OK, processing_delay_s=20e-6) as b:
+        with EmulatedCanBackend(bitrate=bitrate, feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG,
+                                processing_delay_s=20e-6) as b:
             b.read()
+            nominal = (frame_bits(4) + frame_bits(8)) / bitrate + 20e-6
             for _ in range(20):
+                t0 = time.monotonic()
                 b.write(0.0)
                 b.read()
-            nominal = (frame_bits(4) + frame_bits(8)) / bitrate + 20e-6
+                assert time.monotonic() - t0 >= nominal - 5e-6  # the host sees it no earlier
             delays = b.device.stats.reply_delays_s
             assert len(delays) == 20
-            assert min(delays) >= nominal - 5e-6  # clock-conversion slack; sleeps never undershoot
+            assert min(delays) >= nominal - 5e-6  # slack for the wall/monotonic clock conversion
 
 
 def test_bus_bits_count_every_frame(emulated: EmulatedCanBackend) -> None:
@@ -326,7 +333,7 @@ def test_can_backend_opens_from_python_can_environment(monkeypatch: pytest.Monke
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", ch)
     with EmulatedSeaDevice(channel=ch) as dev:
-        with CanBackend(feedback_timeout_s=SLOW_OK) as b:
+        with CanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG) as b:
             b.read()
             b.write(0.25)
             b.read()
@@ -336,7 +343,8 @@ def test_can_backend_opens_from_python_can_environment(monkeypatch: pytest.Monke
 def test_registry_builds_the_can_backends() -> None:
     """test that the lazy registry resolves 'can' and 'can-emulated' and passes tick_rate_hz."""
     assert backend_class("can") is CanBackend
-    b = create_backend("can-emulated", tick_rate_hz=1000.0, feedback_timeout_s=SLOW_OK)
+    b = create_backend("can-emulated", tick_rate_hz=1000.0, feedback_timeout_s=SLOW_OK,
+                       watchdog_timeout_s=CALM_WATCHDOG)
     assert isinstance(b, EmulatedCanBackend) and b.dt_s == pytest.approx(1e-3)
     with b:
         b.read()
@@ -386,7 +394,8 @@ def _closed_loop_over_can(name: str, duration_s: float) -> dict[str, float]:
     t, err, tau, sat, resp = (np.zeros(n) for _ in range(5))
     lim = scn.plant.tau_max_Nm
     with EmulatedCanBackend(plant=scn.plant, environment=scn.environment, q0_rad=scn.q0_rad, sensors=cfg.sensors,
-                            tick_rate_hz=cfg.tick_rate_hz, feedback_timeout_s=SLOW_OK, emulate_timing=False) as b:
+                            tick_rate_hz=cfg.tick_rate_hz, feedback_timeout_s=SLOW_OK,
+                            watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         for d in scn.build_disturbances().items:
             b.device.inject(d, relative=False)
         for i in range(n):

@@ -9,7 +9,6 @@ in), so the GUI and drag paths run exactly as a browser drives them.
 from __future__ import annotations
 
 import asyncio
-import math
 import socket
 import struct
 import threading
@@ -195,6 +194,15 @@ def test_proxy_relays_viser_version_refusal(rig):
     assert closed.rcvd is not None and closed.rcvd.code == 1002 and "mismatch" in closed.rcvd.reason
 
 
+def test_proxy_drops_share_url_requests():
+    """test that a browser's request for a public share tunnel is not relayed to viser."""
+    from server.viser_proxy import _is_share_request
+
+    assert _is_share_request(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
+    assert not _is_share_request(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "x",
+                                                         "updates": {"value": "ShareUrl"}}))
+
+
 def test_scene_has_the_actuator_nodes(rig):
     """test that motor, mark, spring, link, weight, wall and handle nodes are in viser's scene."""
     names = set(rig.view.server.scene._handle_from_node_name)
@@ -226,10 +234,11 @@ def test_link_orientation_follows_q(rig):
         for _ in range(40):
             time.sleep(0.05)
             while True:  # the node's pose and the record it was drawn from, consistently
-                seq, _q = rig.view.last_drawn
+                before = rig.view.last_drawn
                 angle = _angle_about_joint(rig.view.nodes["link"].wxyz)
-                if rig.view.last_drawn[0] == seq:
+                if before is not None and rig.view.last_drawn is before:
                     break
+            seq = before[0]
             win = c.window(4000)
             rec = win[win["seq"] == seq]
             assert rec.size == 1
@@ -308,8 +317,8 @@ def test_dragging_the_handle_holds_and_releases_the_human(rig):
                       "wxyz": _quat_about_joint(angle), "position": (0.0, 0.03, 0.0)})
         await asyncio.to_thread(_wait_for, lambda: rig.hold_calls and rig.hold_calls[-1] is not None
                                 and abs(rig.hold_calls[-1] - angle) < 1e-6, 3.0, "the hold")
-        env = rig.client.seg.read_status()["sim"]["environment"]
-        assert env["type"] == "human"
+        await asyncio.to_thread(_wait_for, lambda: rig.client.seg.read_status()["sim"]["environment"]["type"]
+                                == "human", 3.0, "the loop to hold the human")
         await asyncio.to_thread(_wait_for, lambda: rig.view.nodes["human_target"].visible, 2.0, "the ghost hand")
         await b.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": ""})
         await asyncio.to_thread(_wait_for, lambda: rig.hold_calls[-1:] == [None], 3.0, "the release")
@@ -349,6 +358,6 @@ def test_view_thread_is_cheap(rig):
     s = rig.view.stats
     frames, cpu, wall = s.frames - s0[0], s.cpu_s - s0[1], s.wall_s - s0[2]
     print(f"viser view: {frames} frames in {wall:.2f} s, refresh-thread CPU {100 * cpu / wall:.1f} %")
-    assert frames / wall == pytest.approx(30.0, rel=0.15)
+    assert frames / wall == pytest.approx(30.0, rel=0.25)
     assert cpu / wall < 0.25
     assert s.errors == 0

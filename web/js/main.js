@@ -17,7 +17,8 @@ const RATE_HZ = +(params.get("rate") || 60);      // frames per second asked fro
 const RING_CAPACITY = 32768;                       // buckets per signal kept in the browser
 
 const ring = new BucketRing(RING_SIGNALS, RING_CAPACITY);
-const plots = new PlotPanel($("#plots"), ring);
+const only = params.get("plots") ? params.get("plots").split(",") : null;   // e.g. ?plots=position,error
+const plots = new PlotPanel($("#plots"), ring, { only });
 const controls = new Controls();
 const gains = new GainsPanel($("#gains"));
 const reference = new ReferenceEditor($("#reference"));
@@ -38,7 +39,7 @@ const stream = new StreamClient({
   bucketsPerS: BUCKETS_PER_S[plots.windowS],
   onFrame: (frame) => {
     ring.pushFrame(deriveSignals(frame));
-    plots.noteFrame(frame.arrival);
+    plots.noteFrame(frame.arrival, frame.seq);
   },
   onStatus: (st) => {
     lastWsStatus = performance.now();
@@ -87,7 +88,7 @@ setInterval(() => {
   const s = plots.summary();
   const st = stream.stats;
   $("#plot-stats").textContent =
-    `${fmt(s.fps, 3)} fps · draw ${fmt(s.draw_ms_p50, 2)} ms · frame→paint p95 ${fmt(s.paint_latency_ms_p95, 2)} ms · ` +
+    `${fmt(s.redraw_fps, 3)} fps · draw ${fmt(s.draw_ms_p50, 2)} ms · frame→paint p95 ${fmt(s.paint_latency_ms_p95, 2)} ms · ` +
     `${st.ticksPerBucket || "–"} ticks/bucket · lost ${st.lost}`;
 }, 500);
 

@@ -294,7 +294,7 @@ export class PlotPanel {
    * @param {HTMLElement} container
    * @param {import("./ring.js").BucketRing} ring
    */
-  constructor(container, ring) {
+  constructor(container, ring, { only = null } = {}) {
     this.ring = ring;
     this.windowS = 10;
     this.paused = false;   // user pause
@@ -302,20 +302,22 @@ export class PlotPanel {
     this.snapshot = null;  // frozen data per plot while paused or zoomed
     this.dirty = true;
     this.drawnVersion = -1;
-    this.plots = PLOTS.map((d) => new Plot(d, container, this));
+    const defs = only ? PLOTS.filter((d) => only.includes(d.id)) : PLOTS;
+    this.plots = defs.map((d) => new Plot(d, container, this));
     this.byId = Object.fromEntries(this.plots.map((p) => [p.def.id, p]));
     // performance figures (read by the panel's status line, the tests and server/bench_panel.py)
-    this.metrics = { fps: 0, drawMs: [], paintLatencyMs: [], redraws: 0, rafs: 0 };
+    this.metrics = { fps: 0, drawMs: [], paintLatencyMs: [], redraws: 0, rafs: 0, redrawTimes: [], painted: [] };
     this.pendingArrival = null;   // arrival time (performance.now) of the oldest undrawn frame
-    this.newestArrival = null;
+    this.newestSeq = -1;          // seq of the last record of the newest frame received
     this.onStateChange = () => {};
     this._rafTimes = [];
     this.loop = this.loop.bind(this);
     requestAnimationFrame(this.loop);
   }
 
-  noteFrame(arrival) {
+  noteFrame(arrival, seq) {
     if (this.pendingArrival === null) this.pendingArrival = arrival;
+    this.newestSeq = seq;
     this.newestArrival = arrival;
   }
 
@@ -388,14 +390,19 @@ export class PlotPanel {
     }
     this.drawnVersion = ring.version;
     this.dirty = false;
+    const seq = this.live ? this.newestSeq : -1;
+    const seqArrival = this.newestArrival;
     // uPlot commits in a microtask queued by setData: ours, queued after, runs once all drew
     queueMicrotask(() => {
       const t1 = performance.now();
       const m = this.metrics;
       m.redraws++;
       push(m.drawMs, t1 - t0);
-      if (this.live && this.pendingArrival !== null) {
+      push(m.redrawTimes, t1, 240);
+      if (seq >= 0 && this.pendingArrival !== null) {
         push(m.paintLatencyMs, t1 - this.pendingArrival);
+        // [record seq, epoch ms its frame arrived, epoch ms its plots were drawn] (bench)
+        push(m.painted, [seq, performance.timeOrigin + seqArrival, performance.timeOrigin + t1], 4000);
       }
       this.pendingArrival = null;
     });
@@ -420,8 +427,10 @@ export class PlotPanel {
       return s[Math.min(s.length - 1, Math.floor(p * s.length))];
     };
     const m = this.metrics;
+    const rt = m.redrawTimes.filter((t) => t > performance.now() - 2000);
+    const redrawFps = rt.length > 1 ? (1000 * (rt.length - 1)) / (rt[rt.length - 1] - rt[0]) : 0;
     return {
-      fps: m.fps, rafs: m.rafs, redraws: m.redraws,
+      fps: m.fps, redraw_fps: redrawFps, rafs: m.rafs, redraws: m.redraws, n_plots: this.plots.length,
       draw_ms_p50: q(m.drawMs, 0.5), draw_ms_p95: q(m.drawMs, 0.95),
       paint_latency_ms_p50: q(m.paintLatencyMs, 0.5), paint_latency_ms_p95: q(m.paintLatencyMs, 0.95),
       window_s: this.windowS, live: this.live,

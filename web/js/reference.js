@@ -108,15 +108,35 @@ export class ReferenceEditor {
         input, h("span", { class: "unit" }, u), h("span", { class: "field-error", dataset: { field: key } })));
     }
     this.hint.textContent = this.type === "waypoints"
-      ? "click: add point · drag: move · double-click or Delete: remove · arrows nudge the selected point"
+      ? "click: add point · drag: move · double-click or Delete: remove · arrows nudge · periodic: last value = first"
       : "";
     this.chartBox.classList.toggle("editable", this.type === "waypoints");
   }
 
   changed() {
     this.applyBtn.disabled = true;
+    this.fitPeriod();
     this.requestPreview();
     this.u.redraw(false);
+  }
+
+  /** A periodic waypoint reference must span its points: grow the period with them. */
+  fitPeriod() {
+    const v = this.values.waypoints;
+    if (this.type !== "waypoints" || !(v.period_s > 0) || this.points.length < 2) return;
+    // ... and end where it starts: the last value follows the first (or the first the last
+    // while the last one is dragged)
+    const pts = this.points;
+    const last = pts.length - 1;
+    if (this.drag && this.drag.i === last) pts[0][1] = pts[last][1];
+    else pts[last][1] = pts[0][1];
+    const span = this.points[this.points.length - 1][0] - this.points[0][0];
+    if (span > v.period_s) {
+      v.period_s = Math.ceil(span * 2 + 1) / 2;   // next half second beyond the last point
+      const input = this.fields.querySelector("#ref-period_s");
+      if (input) input.value = v.period_s;
+      this.hint.textContent = `period grown to ${v.period_s} s to span the waypoints`;
+    }
   }
 
   async doPreview() {

@@ -1,0 +1,84 @@
+"""Failure behaviour of the whole system: killed server, killed control process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from server.mcap_io import read_recording, recover
+from server.shm import StateSegment
+
+from .serve_helpers import kill_control_processes, serve, start_serve, stop, wait_ready
+
+
+def _control_pid(shm: str) -> int:
+    seg = StateSegment.attach(shm)
+    try:
+        return int(seg.writer_pid)
+    finally:
+        seg.close()
+
+
+def test_killed_server_leaves_the_loop_running_and_a_restart_reattaches(tmp_path):
+    """test that kill -9 of the server keeps the loop running, a new server reattaches and shows its state, and the interrupted recording is readable"""
+    with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
+        assert api.post("/api/presets/fig4b").status_code == 200
+        name = api.post("/api/recordings/start", json={"name": "interrupted"}).json()["name"]
+        time.sleep(1.5)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        seg = StateSegment.attach(shm)
+        n0 = seg.write_count
+        time.sleep(0.5)
+        assert seg.write_count - n0 > 500 and seg.is_alive()  # the loop did not notice
+        seg.close()
+        again = start_serve(shm, port, "--no-viser", recordings=str(tmp_path))
+        try:
+            api2 = wait_ready(port)
+            st = api2.get("/api/status").json()
+            assert st["alive"] and st["mode"] == "position" and st["preset"]["name"] == "fig4b"
+            assert api2.patch("/api/params", json={"set": {"position.rho_Nm": 0.03}}).status_code == 200
+            api2.close()
+        finally:
+            stop(again)
+        path = tmp_path / name
+        try:
+            records, _, _ = read_recording(path)
+        except Exception:  # noqa: BLE001 - not closed cleanly: it must be recoverable
+            info = recover(path)
+            records, _, _ = read_recording(info["path"])
+        assert records.size > 2000
+
+
+def test_killed_control_process_is_shown_and_commands_refused(tmp_path):
+    """test that after kill -9 of the control process the stream reports it within 200 ms and commands get 503"""
+    from websockets.sync.client import connect
+
+    with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
+        pid = _control_pid(shm)
+        with connect(f"ws://127.0.0.1:{port}/ws/stream") as ws:
+            ws.send(json.dumps({"signals": ["q_rad"], "rate_hz": 30}))
+            t_end = time.monotonic() + 5
+            while time.monotonic() < t_end:  # wait for a first status: alive
+                msg = ws.recv(timeout=2)
+                if isinstance(msg, str) and json.loads(msg).get("alive"):
+                    break
+            os.kill(pid, signal.SIGKILL)
+            t_kill = time.monotonic()
+            seen = None
+            while time.monotonic() - t_kill < 3:
+                msg = ws.recv(timeout=2)
+                if isinstance(msg, str):
+                    st = json.loads(msg)
+                    if st.get("type") == "status" and st["alive"] is False:
+                        seen = time.monotonic() - t_kill
+                        break
+            assert seen is not None and seen < 0.2, seen
+        assert api.get("/api/status").json()["alive"] is False
+        r = api.put("/api/mode", json={"mode": "position"})
+        assert r.status_code == 503 and "not running" in r.json()["detail"]
