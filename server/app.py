@@ -62,6 +62,7 @@ class Hub:
         self._lock = threading.Lock()
         #: called with every applied command (the recorder logs them)
         self.listeners: list[Any] = []
+        self._status_cache: tuple[float, dict[str, Any]] | None = None
 
     @property
     def seg(self):
@@ -90,6 +91,7 @@ class Hub:
                 raise HTTPException(409, str(exc)) from None
             except TimeoutError as exc:
                 raise HTTPException(503, f"the control process did not answer: {exc}") from None
+        self._status_cache = None
         for cb in self.listeners:
             cb({"version": version, **payload})
         return version
@@ -111,8 +113,18 @@ class Hub:
             "overruns": int(w["overruns"][-1]), "missed_window": int(np.sum(lat > period_us / 2)),
         }
 
-    def status(self) -> dict[str, Any]:
-        """The body of ``GET /api/status``."""
+    def status(self, max_age_s: float = 0.1) -> dict[str, Any]:
+        """The body of ``GET /api/status``; computed at most every ``max_age_s`` (shared by
+        every client: timing statistics over 2 s of records are not free)."""
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < max_age_s and cached[1]["alive"] == self.alive():
+            return cached[1]
+        st = self._status()
+        self._status_cache = (now, st)
+        return st
+
+    def _status(self) -> dict[str, Any]:
         alive = self.alive()
         st = self.seg.read_status() or {}
         latest = self.client.latest()

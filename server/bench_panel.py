@@ -186,7 +186,7 @@ def server_cpu(h: Any, srv: Any, seconds: float) -> dict[str, Any]:
     time.sleep(idle_s)
     idle_pct = 100.0 * (h.proc_cpu_s(srv.pid) - c0) / (time.monotonic() - t0)
     # two browsers (a second tab of one browser would be a throttled background tab)
-    with h.chromium() as ctx_a, h.chromium() as ctx_b:
+    with h.chromium(2) as (ctx_a, ctx_b):
         pages = [ctx_a.new_page(), ctx_b.new_page()]
         for p in pages:
             p.goto(f"{srv.url}?viser=0")

@@ -460,13 +460,23 @@ class ControlLoop:
     def start_worker(self, poll_s: float = 200e-6) -> None:
         """Prepare commands in a background thread (used by :meth:`run`).
 
-        The thread drops real-time scheduling and leaves the loop's CPU (both are per-thread
-        on Linux), so that it never competes with the loop for a processor."""
+        The thread leaves the loop's CPU (affinity is per thread on Linux).  It shares the
+        GIL with the loop, so it must never be preempted while holding it: when the loop runs
+        SCHED_FIFO, the worker runs SCHED_FIFO too, ten levels below, on the other CPUs
+        (its work is short: a poll every 200 µs, a command's preparation now and then)."""
         loop_cpus = os.sched_getaffinity(0)
+        try:
+            loop_policy = os.sched_getscheduler(0)
+            loop_prio = os.sched_getparam(0).sched_priority
+        except (OSError, AttributeError):
+            loop_policy, loop_prio = None, 0
 
         def work() -> None:
             try:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                if loop_policy == getattr(os, "SCHED_FIFO", None) and loop_prio > 1:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, loop_prio - 10)))
+                else:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 others = set(range(os.cpu_count() or 1)) - loop_cpus
                 if others and len(loop_cpus) == 1:
                     os.sched_setaffinity(0, others)

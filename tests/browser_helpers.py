@@ -188,23 +188,32 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
             _stop_pid(pid)
 
 
+def launch(pw: Any, user_dir: str, **launch: Any) -> Any:
+    """A persistent chromium context of playwright ``pw`` on the user data dir ``user_dir``."""
+    return pw.chromium.launch_persistent_context(
+        user_dir, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True, viewport=VIEWPORT, **launch)
+
+
 @contextlib.contextmanager
-def chromium(**launch: Any) -> Iterator[Any]:
-    """A persistent chromium context on a fresh, temporary user data dir."""
+def chromium(n: int = 1, **launch_args: Any) -> Iterator[Any]:
+    """``n`` separate chromium browsers (persistent contexts), each on a fresh temporary user
+    data dir; yields the context (or a list of ``n`` contexts when ``n`` > 1)."""
     from playwright.sync_api import sync_playwright
 
-    user_dir = tempfile.mkdtemp(prefix="sealab-chromium-")
+    dirs = [tempfile.mkdtemp(prefix="sealab-chromium-") for _ in range(n)]
     try:
-        with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                user_dir, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
-                viewport=VIEWPORT, **launch)
+        with sync_playwright() as pw:
+            ctxs = []
             try:
-                yield ctx
+                for d in dirs:
+                    ctxs.append(launch(pw, d, **launch_args))
+                yield ctxs[0] if n == 1 else ctxs
             finally:
-                ctx.close()
+                for c in ctxs:
+                    c.close()
     finally:
-        shutil.rmtree(user_dir, ignore_errors=True)
+        for d in dirs:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 def wait_until(fn, timeout_s: float = 10.0, interval_s: float = 0.1, what: str = "condition") -> Any:

@@ -1,4 +1,39 @@
 // REST client for docs/api.md. Every call resolves to the parsed JSON body or throws ApiError.
+//
+// Every request carries this tab's panel id (X-SEALab-Client; the server's control lease:
+// one panel acts at a time) and, when the page was opened with ?token=..., the API token.
+
+function makeClientId() {
+  const key = "sealab.client";
+  try {
+    let id = sessionStorage.getItem(key);
+    if (!id) {
+      id = `panel-${Math.random().toString(36).slice(2, 10)}${Date.now().toString(36).slice(-4)}`;
+      sessionStorage.setItem(key, id);
+    }
+    return id;
+  } catch {
+    return `panel-${Math.random().toString(36).slice(2, 12)}`;
+  }
+}
+
+/** This tab's identity and the token (from the page URL), shared by REST, stream and viser. */
+export const session = {
+  client: makeClientId(),
+  token: new URLSearchParams(location.search).get("token") || "",
+  /** `path` with ?token= (and extra query params) for URLs the browser opens itself. */
+  withQuery(path, extra = {}) {
+    const q = new URLSearchParams(extra);
+    if (this.token) q.set("token", this.token);
+    const qs = q.toString();
+    return qs ? `${path}${path.includes("?") ? "&" : "?"}${qs}` : path;
+  },
+  headers() {
+    const h = { "X-SEALab-Client": this.client };
+    if (this.token) h.Authorization = `Bearer ${this.token}`;
+    return h;
+  },
+};
 
 export class ApiError extends Error {
   /**
@@ -35,7 +70,7 @@ async function call(method, path, body) {
   try {
     res = await fetch(path, {
       method,
-      headers: body === undefined ? {} : { "Content-Type": "application/json" },
+      headers: { ...session.headers(), ...(body === undefined ? {} : { "Content-Type": "application/json" }) },
       body: body === undefined ? undefined : JSON.stringify(body),
     });
   } catch (err) {
@@ -48,8 +83,15 @@ async function call(method, path, body) {
   }
   if (!res.ok) {
     const { message, fields } = parseDetail(data && typeof data === "object" ? data.detail : data);
-    const label = { 409: "refused", 422: "invalid", 503: "control process not running" }[res.status] || `HTTP ${res.status}`;
-    throw new ApiError(res.status, `${label}: ${message || res.statusText}`, fields);
+    const label = { 401: "not authorised", 403: "forbidden", 409: "refused", 422: "invalid",
+      503: "control process not running" }[res.status] || `HTTP ${res.status}`;
+    const err = new ApiError(res.status, `${label}: ${message || res.statusText}`, fields);
+    // the control lease: another panel acts; the header offers "take control"
+    if (res.status === 409 && /another panel holds control/.test(message)) {
+      err.lease = true;
+      window.dispatchEvent(new CustomEvent("sealab:lease-refused", { detail: message }));
+    }
+    throw err;
   }
   return data;
 }
@@ -69,5 +111,8 @@ export const api = {
   previewReference: (kind, reference, duration_s) =>
     call("POST", "/api/reference/preview", { kind, reference, ...(duration_s ? { duration_s } : {}) }),
   presets: () => call("GET", "/api/presets"),
+  control: () => call("GET", "/api/control"),
+  takeControl: () => call("POST", "/api/control/take"),
+  releaseControl: () => call("POST", "/api/control/release"),
   runPreset: (name, settings) => call("POST", `/api/presets/${encodeURIComponent(name)}`, settings ? { settings } : {}),
 };

@@ -19,6 +19,36 @@ export class Controls {
     this.presetSel = $("#preset-select");
     this.presetSel.addEventListener("change", () => this.describePreset());
     $("#preset-run").addEventListener("click", () => this.runPreset());
+    $("#take-control").addEventListener("click", () => this.takeControl());
+    window.addEventListener("sealab:lease-refused", () => {
+      this.pollControl();
+      toast("another panel holds control: use “Take control” in the status bar to act from here", "error", 6000);
+    });
+    this.pollControl();
+    this.controlTimer = setInterval(() => this.pollControl(), 2000);
+  }
+
+  /** The control lease (GET /api/control): who may act. Hidden if the server has none. */
+  async pollControl() {
+    let c;
+    try {
+      c = await api.control();
+    } catch (err) {
+      if (err.status === 404) { clearInterval(this.controlTimer); $("#h-control").hidden = true; }
+      return;
+    }
+    const el = $("#h-control");
+    el.hidden = false;
+    const other = c.holder && !c.you_hold;
+    el.dataset.state = c.you_hold ? "you" : other ? "other" : "free";
+    const since = c.since ? new Date(c.since * 1000).toLocaleTimeString() : "";
+    $("#h-control-who").textContent = c.you_hold ? "this panel" : other ? `another panel (since ${since})` : "free";
+    $("#take-control").hidden = !other;
+  }
+
+  async takeControl() {
+    await this.run(api.takeControl(), "this panel now holds control");
+    this.pollControl();
   }
 
   async run(promise, okMsg) {

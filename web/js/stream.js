@@ -1,3 +1,5 @@
+import { session } from "./api.js";
+
 // WebSocket /ws/stream client: subscribes, decodes the SLB1 binary frames into a BucketRing,
 // forwards status text frames. Reconnects with backoff. See docs/api.md "Live stream".
 
@@ -51,7 +53,8 @@ export class StreamClient {
 
   url() {
     const proto = location.protocol === "https:" ? "wss:" : "ws:";
-    return `${proto}//${location.host}/ws/stream`;
+    // ?client= ties the control lease to this connection (released when it closes)
+    return `${proto}//${location.host}${session.withQuery("/ws/stream", { client: session.client })}`;
   }
 
   start() {

@@ -3,18 +3,19 @@
 // choice is remembered, and ?viser=0 starts with it hidden.
 
 import { $ } from "./ui.js";
+import { session } from "./api.js";
 
 const KEY = "sealab.viser.hidden";
 
 export class ViserPane {
   constructor(root, url = "/viser/") {
     this.root = root;
-    this.url = url;
+    this.url = session.withQuery(url);
     this.frame = $("#viser-frame", root);
     this.placeholder = $("#viser-placeholder", root);
     this.toggleBtn = $("#viser-toggle", root);
     $("#viser-retry", root).addEventListener("click", () => this.check());
-    $("#viser-open", root).href = url;
+    $("#viser-open", root).href = this.url;
     this.toggleBtn.addEventListener("click", () => this.setHidden(!this.hidden));
     const q = new URLSearchParams(location.search).get("viser");
     let hidden = false;
@@ -43,7 +44,7 @@ export class ViserPane {
     let ok = false;
     let why = "";
     try {
-      const res = await fetch(this.url, { method: "GET", cache: "no-store" });
+      const res = await fetch(this.url, { method: "GET", cache: "no-store", headers: session.headers() });
       ok = res.ok && (res.headers.get("content-type") || "").includes("html");
       why = ok ? "" : `${this.url} answered HTTP ${res.status}`;
     } catch (err) {
