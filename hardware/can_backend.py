@@ -133,7 +133,8 @@ class CanBackend(Backend):
         sensors: encoder resolutions (:class:`SensorParams`: motor 2048 PPR ×4 before the
             reducer N, link 1024 PPR ×4).
         tau_max_Nm: torque limit the device is configured to enforce, N·m (link side).
-        watchdog_timeout_s: device command watchdog, s (default 10 ms = 20 ticks at 2 kHz).
+        watchdog_timeout_s: device command watchdog, s (default 50 ms = 100 ticks at 2 kHz: a
+            general-purpose Linux host stalls for several ms now and then; firmware may go lower).
         feedback_timeout_s: an answer is missing when it has not arrived this long after
             its command was sent, s (default 1.2 tick periods: ``read()`` waits at most
             ~0.2 period past the nominal tick for a late frame).
@@ -150,7 +151,7 @@ class CanBackend(Backend):
     def __init__(self, *, interface: str | None = None, channel: str | int | None = None,
                  bitrate: int | None = None, node_id: int = 1, tick_rate_hz: float = 2000.0,
                  sensors: SensorParams | None = None, tau_max_Nm: float = 8.0,
-                 watchdog_timeout_s: float = 0.010, feedback_timeout_s: float | None = None,
+                 watchdog_timeout_s: float = 0.050, feedback_timeout_s: float | None = None,
                  max_missed: int = 5, handshake_timeout_s: float = 0.5, **bus_kwargs: Any) -> None:
         super().__init__()
         if not (isinstance(node_id, int) and 1 <= node_id <= 15):

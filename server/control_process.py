@@ -631,6 +631,10 @@ class ControlLoop:
         try:
             with LoopGc() as gcc:
                 self.publish_status()
+                if self.backend.state == BackendState.CREATED:
+                    # open at the last moment: a CAN device's watchdog starts counting here
+                    self.backend.open()
+                    self.publish_status()
                 self.seg.set_state(WriterState.RUNNING)
                 waiter.start()
                 while not stop():
@@ -708,12 +712,13 @@ def run_process(args: argparse.Namespace) -> int:
     backend = build_backend(args.backend, rate, options)
     seg = StateSegment.create(args.shm, tick_rate_hz=rate)
     try:
-        backend.open()
-        loop = ControlLoop(backend, seg, tick_rate_hz=rate)
+        # real-time first: threads a backend starts (e.g. the emulated CAN device) inherit the
+        # loop's policy and CPU, so they hand the GIL back and forth on one CPU with it
         if not args.no_rt:
             cpu = args.cpu if args.cpu is not None else (os.cpu_count() or 1) - 1
             for w in configure_realtime(args.rt_priority, cpu):
                 print(f"sealab control: warning: {w}", file=sys.stderr)
+        loop = ControlLoop(backend, seg, tick_rate_hz=rate)  # run() opens the backend
         print(f"sealab control: {args.backend} backend at {rate:g} Hz, shared memory {args.shm!r}, pid {os.getpid()}",
               file=sys.stderr, flush=True)
         loop.run(duration_s=args.duration, stop=lambda: stop_flag["stop"])

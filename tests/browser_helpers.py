@@ -109,13 +109,14 @@ def _stop_pid(pid: int, timeout_s: float = 8.0) -> None:
 class Server:
     """A running ``sealab serve``: its address, pids and small HTTP helpers."""
 
-    def __init__(self, proc: subprocess.Popen, port: int, shm: str, log_path: Path) -> None:
+    def __init__(self, proc: subprocess.Popen, port: int, shm: str, log_path: Path, token: str | None = None) -> None:
         self.proc = proc
         self.port = port
         self.shm = shm
         self.log_path = log_path
         self.url = f"http://127.0.0.1:{port}/"
-        self.http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0)
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0, headers=headers)
         self.control_pids: list[int] = []
 
     @property
@@ -145,8 +146,10 @@ class Server:
 
 
 @contextlib.contextmanager
-def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = None) -> Iterator[Server]:
-    """``sealab serve`` on a free port and a fresh shared-memory segment; stopped on exit."""
+def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = None,
+                  auth_token: str | None = None) -> Iterator[Server]:
+    """``sealab serve`` on a free port and a fresh shared-memory segment; stopped on exit.
+    ``extra`` goes to the command line; ``auth_token``: send it with the helper's requests."""
     port = free_port()
     shm = f"sealab-web-{uuid.uuid4().hex[:8]}"
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="sealab-serve-"))
@@ -156,7 +159,7 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
     with open(log_path, "wb") as logf:
         proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--shm", shm, *extra], cwd=REPO,
                                 stdout=logf, stderr=subprocess.STDOUT)
-    srv = Server(proc, port, shm, log_path)
+    srv = Server(proc, port, shm, log_path, auth_token)
     try:
         deadline = time.monotonic() + timeout_s
         while True:

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from tests.browser_helpers import REPO, chromium, chromium_missing, sealab_server, wait_until
+from tests.browser_helpers import REPO, chromium_missing, sealab_server, wait_until
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")
 
@@ -196,3 +196,47 @@ def test_emergency_stop_stops(server, panel):
     page.click("#fault-clear")
     wait_until(lambda: server.get("/api/status")["fault"]["bits"] == 0, what="fault cleared again")
     assert page.errors == []
+
+
+def test_second_panel_takes_control(server, panel):
+    """test that a second panel is refused while the first holds control, says so, and can
+    take control explicitly (the server's control lease)."""
+    first = panel
+    first.click("#mode-switch [data-mode=idle]")  # the first panel acts: it holds the lease
+    wait_until(lambda: server.get("/api/status")["mode"] == "idle", what="mode idle")
+    second = first.context.new_page()
+    try:
+        second.goto(server.url + "?viser=0")
+        second.wait_for_function("window.__sealab !== undefined", timeout=15000)
+        second.wait_for_selector("#h-control[data-state=other]", timeout=10000)
+        second.click("#mode-switch [data-mode=position]")
+        second.wait_for_selector("#take-control:not([hidden])", timeout=5000)
+        assert server.get("/api/status")["mode"] == "idle"  # refused
+        second.click("#take-control")
+        second.wait_for_selector("#h-control[data-state=you]", timeout=5000)
+        second.click("#mode-switch [data-mode=position]")
+        wait_until(lambda: server.get("/api/status")["mode"] == "position", what="mode position from panel 2")
+    finally:
+        second.close()  # its stream closes: the lease is released
+    first.wait_for_selector("#h-control:not([data-state=other])", timeout=10000)
+
+
+def test_panel_with_token(panel, tmp_path_factory):
+    """test that a panel opened as http://host/?token=... (a token-protected server) streams
+    and acts with the token."""
+    with sealab_server("--token", "sealab-test-token", "--no-viser", auth_token="sealab-test-token",
+                       log_dir=tmp_path_factory.mktemp("serve-token")) as srv:
+        assert srv.http.get("/api/status", headers={"Authorization": ""}).status_code == 401
+        page = panel.context.new_page()  # one playwright per process: a new tab of the same browser
+        try:
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(srv.url + "?token=sealab-test-token")
+            page.wait_for_selector("#h-stream[data-state=open]", timeout=15000)
+            page.wait_for_selector("#health[data-state=ok]", timeout=10000)
+            page.click("#mode-switch [data-mode=position]")
+            wait_until(lambda: srv.get("/api/status")["mode"] == "position", what="mode set with the token")
+            page.wait_for_selector("#viser[data-state=missing]", timeout=10000)  # --no-viser: placeholder
+            assert errors == []
+        finally:
+            page.close()

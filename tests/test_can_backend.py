@@ -78,7 +78,7 @@ def test_first_read_is_the_initial_sample_like_the_simulator() -> None:
         fb, ref = b.read(), sim.read()
         assert (fb.t_s, fb.q_rad, fb.theta_rad) == (ref.t_s, ref.q_rad, ref.theta_rad)
         assert b.device.state is DeviceState.DISABLED  # configured, torque not yet enabled
-        assert b.device.watchdog_timeout_s == pytest.approx(0.010)
+        assert b.device.watchdog_timeout_s == pytest.approx(0.050)  # the host default reaches the device
     sim.close()
 
 

@@ -64,6 +64,7 @@ export class GainsPanel {
   async load() {
     const res = await api.params();
     this.limits = res.limits || {};
+    this.choices = res.choices || {};   // {name: [allowed values]} (switching laws, variants, flags)
     this.values = res.values || {};
     this.render();
   }
@@ -111,7 +112,7 @@ export class GainsPanel {
         h("span", { class: "gain-range" }, `${fmt(lim.min)}–${fmt(lim.max)}${lim.log ? " log" : ""}`), err);
       this.rows[name] = { row, set: (x) => { slider.value = sc.toSlider(x); num.value = x; }, err };
     } else {
-      const choices = lim?.choices;
+      const choices = this.choices?.[name] ?? lim?.choices;
       let input;
       if (Array.isArray(choices)) {
         input = h("select", { id, dataset: { name } }, choices.map((c) => h("option", { value: JSON.stringify(c) }, String(c))));
