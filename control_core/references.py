@@ -39,16 +39,21 @@ _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
 class ReferenceError(ValueError):
-    """A reference definition is invalid (bad type, shape or value)."""
+    """A reference definition is invalid (bad type, shape or value); ``field`` names the
+    offending field when there is one."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 def _finite(name: str, v: Any) -> float:
     try:
         f = float(v)
     except (TypeError, ValueError):
-        raise ReferenceError(f"{name} must be a number, got {v!r}") from None
+        raise ReferenceError(f"{name} must be a number, got {v!r}", name) from None
     if isinstance(v, bool) or not math.isfinite(f):
-        raise ReferenceError(f"{name} must be a finite number, got {v!r}")
+        raise ReferenceError(f"{name} must be a finite number, got {v!r}", name)
     return f
 
 
@@ -134,7 +139,7 @@ class Sine(Reference):
         self.amplitude = _finite("amplitude", amplitude)
         self.frequency_hz = _finite("frequency_hz", frequency_hz)
         if self.frequency_hz < 0:
-            raise ReferenceError(f"frequency_hz must be >= 0, got {frequency_hz!r}")
+            raise ReferenceError(f"frequency_hz must be >= 0, got {frequency_hz!r}", "frequency_hz")
         self.offset = _finite("offset", offset)
         self.phase_rad = _finite("phase_rad", phase_rad)
         self._w = 2.0 * math.pi * self.frequency_hz
@@ -168,7 +173,7 @@ class Step(Reference):
         self.initial = _finite("initial", initial)
         self.rise_s = _finite("rise_s", rise_s)
         if self.rise_s < 0:
-            raise ReferenceError(f"rise_s must be >= 0, got {rise_s!r}")
+            raise ReferenceError(f"rise_s must be >= 0, got {rise_s!r}", "rise_s")
 
     def at(self, t_s: float) -> Derivs:
         if self.rise_s <= 0.0:
@@ -218,25 +223,25 @@ class Waypoints(Reference):
         try:
             pts = [(float(p[0]), float(p[1])) for p in points]
         except (TypeError, ValueError, IndexError):
-            raise ReferenceError("points must be a list of [t_s, value] pairs") from None
+            raise ReferenceError("points must be a list of [t_s, value] pairs", "points") from None
         if len(pts) < 2:
-            raise ReferenceError(f"need at least 2 waypoints, got {len(pts)}")
+            raise ReferenceError(f"need at least 2 waypoints, got {len(pts)}", "points")
         if len(pts) > MAX_WAYPOINTS:
-            raise ReferenceError(f"at most {MAX_WAYPOINTS} waypoints, got {len(pts)}")
+            raise ReferenceError(f"at most {MAX_WAYPOINTS} waypoints, got {len(pts)}", "points")
         for i, (t, v) in enumerate(pts):
             if not (math.isfinite(t) and math.isfinite(v)):
-                raise ReferenceError(f"waypoint {i} is not finite: {(t, v)!r}")
+                raise ReferenceError(f"waypoint {i} is not finite: {(t, v)!r}", "points")
         for i in range(1, len(pts)):
             if pts[i][0] - pts[i - 1][0] < 1e-3:
-                raise ReferenceError(f"waypoint times must increase by at least 1 ms (waypoint {i})")
+                raise ReferenceError(f"waypoint times must increase by at least 1 ms (waypoint {i})", "points")
         self.period_s = _finite("period_s", period_s)
         if self.period_s < 0:
-            raise ReferenceError("period_s must be >= 0")
+            raise ReferenceError("period_s must be >= 0", "period_s")
         if self.period_s > 0:
             if self.period_s < pts[-1][0] - pts[0][0]:
-                raise ReferenceError("period_s must be at least the span of the waypoints")
+                raise ReferenceError("period_s must be at least the span of the waypoints", "period_s")
             if abs(pts[-1][1] - pts[0][1]) > 1e-12:
-                raise ReferenceError("a periodic trajectory must end where it starts")
+                raise ReferenceError("a periodic trajectory must end where it starts", "period_s")
         self.points = pts
         self._times = [p[0] for p in pts]
         self._segments = self._build(pts)

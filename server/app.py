@@ -46,6 +46,7 @@ log = logging.getLogger("sealab.server")
 REPO = Path(__file__).resolve().parent.parent
 WEB_DIR = REPO / "web"
 STREAM_MAGIC = b"SLB1"
+TOKEN_COOKIE = "sealab_token"
 _HEADER = struct.Struct("<4sIIIQQ")
 
 
@@ -221,7 +222,8 @@ def _validate_reference(body: ReferenceBody) -> Any:
     try:
         return reference_from_dict(ref)
     except ReferenceError as exc:
-        raise HTTPException(422, [{"loc": ["body", "reference"], "msg": str(exc), "type": "value_error"}]) from None
+        loc = ["body", "reference"] + ([exc.field] if exc.field else [])
+        raise HTTPException(422, [{"loc": loc, "msg": str(exc), "type": "value_error"}]) from None
 
 
 def preview_reference(body: PreviewBody, status: dict[str, Any] | None) -> dict[str, Any]:
@@ -360,11 +362,12 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["*"],
                            allow_headers=["Authorization", "Content-Type", "X-SEALab-Client"])
 
-    def token_ok(headers: Any, query: Any) -> bool:
+    def token_ok(headers: Any, query: Any, cookies: Any = None) -> bool:
         if not token:
             return True
         auth = headers.get("authorization", "")
-        given = auth[7:] if auth.lower().startswith("bearer ") else query.get("token", "")
+        given = auth[7:] if auth.lower().startswith("bearer ") else (
+            query.get("token") or (cookies or {}).get(TOKEN_COOKIE, ""))
         return hmac.compare_digest(given.encode(), token.encode())
 
     app.state.token_ok = token_ok
@@ -373,7 +376,7 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
     async def guard(request: Request, call_next):
         path = request.url.path
         if path.startswith("/api") or path.startswith("/viser"):
-            if not token_ok(request.headers, request.query_params):
+            if not token_ok(request.headers, request.query_params, request.cookies):
                 return JSONResponse(status_code=401, content={"detail": "a valid token is required "
                                                               "(Authorization: Bearer <token> or ?token=)"},
                                     headers={"WWW-Authenticate": "Bearer"})
@@ -386,6 +389,12 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
                 refusal = app.state.lease.check(_client_id(request.headers.get("x-sealab-client")))
                 if refusal:
                     return JSONResponse(status_code=409, content={"detail": refusal})
+            if token and path.startswith("/viser") and request.query_params.get("token"):
+                # the 3D view's own client loads assets and opens its websocket without the
+                # query string: hand it the token as a same-site cookie
+                response = await call_next(request)
+                response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict", path="/viser")
+                return response
         return await call_next(request)
 
     app.state.recordings = RecordingManager(hub, recordings_dir or REPO / "recordings")
@@ -554,7 +563,7 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
     @app.websocket("/ws/stream")
     async def stream(ws: WebSocket) -> None:
         origin = ws.headers.get("origin")
-        if not token_ok(ws.headers, ws.query_params) or (
+        if not token_ok(ws.headers, ws.query_params, ws.cookies) or (
                 origin and not _same_origin(origin, ws.headers.get("host")) and origin not in app.state.cors_origins):
             await ws.close(code=1008)  # policy violation: no token or a foreign origin
             return
@@ -595,6 +604,13 @@ class Streamer:
     """
 
     FIELDS = {f.name for f in RECORD_FIELDS if np.dtype(f.dtype).kind in "fiu"}
+    #: signals computed per record before the min/max (so a bucket's extremes are exact)
+    DERIVED = {
+        "e_q_rad": lambda r: r["q_des_rad"] - r["q_rad"],
+        "e_q_true_rad": lambda r: r["q_des_rad"] - r["q_true_rad"],
+        "e_tau_s_Nm": lambda r: r["tau_s_des_Nm"] - r["tau_s_Nm"],
+        "e_tau_s_true_Nm": lambda r: r["tau_s_des_Nm"] - r["tau_s_true_Nm"],
+    }
 
     def __init__(self, hub: Hub, ws: WebSocket, *, max_backlog_s: float = 1.0) -> None:
         self.hub = hub
@@ -605,6 +621,7 @@ class Streamer:
         self.max_backlog = int(hub.seg.tick_rate_hz * max_backlog_s)
         self.seq = hub.seg.write_count
         self.lost = 0
+        self._history_backlog = 0
 
     def subscribe(self, msg: Any) -> str | None:
         """Apply a subscription message; return an error text or None."""
@@ -613,7 +630,7 @@ class Streamer:
         sig = msg.get("signals", self.signals)
         if not isinstance(sig, list) or not sig or len(sig) > 64 or not all(isinstance(s, str) for s in sig):
             return "signals must be a non-empty list of at most 64 field names"
-        unknown = [s for s in sig if s not in self.FIELDS]
+        unknown = [s for s in sig if s not in self.FIELDS and s not in self.DERIVED]
         if unknown:
             return f"unknown signals {unknown}; see GET /api/signals"
         rate = msg.get("rate_hz", self.rate_hz)
@@ -621,19 +638,28 @@ class Streamer:
         for name, v, lo, hi in (("rate_hz", rate, 1, 120), ("buckets_per_s", bps, 1, self.hub.seg.tick_rate_hz)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
                 return f"{name} must be a number in [{lo}, {hi:g}]"
+        hist = msg.get("history_s", 0)
+        if isinstance(hist, bool) or not isinstance(hist, (int, float)) or not math.isfinite(hist) or not 0 <= hist <= 30:
+            return "history_s must be a number in [0, 30]"
         self.signals = list(sig)
         self.rate_hz = float(rate)
         self.ticks_per_bucket = max(1, int(round(self.hub.seg.tick_rate_hz / float(bps))))
-        self.seq = self.hub.seg.write_count
+        w = self.hub.seg.write_count
+        back = min(int(hist * self.hub.seg.tick_rate_hz), w, self.hub.seg.capacity - 4096)
+        self.seq = w - back
+        # the first frame may carry the history: allow it past the backlog limit once
+        self._history_backlog = back
         return None
 
     def frame(self) -> bytes | None:
         """Everything new since the last frame, as one binary frame (None if nothing)."""
         seg = self.hub.seg
         w = seg.write_count
-        if w - self.seq > self.max_backlog:
-            self.lost += w - self.max_backlog - self.seq
-            self.seq = w - self.max_backlog
+        limit = max(self.max_backlog, self._history_backlog)
+        self._history_backlog = 0
+        if w - self.seq > limit:
+            self.lost += w - limit - self.seq
+            self.seq = w - limit
         k = self.ticks_per_bucket
         nb = (w - self.seq) // k
         if nb <= 0 or not self.signals:
@@ -650,20 +676,28 @@ class Streamer:
         parts = [_HEADER.pack(STREAM_MAGIC, len(self.signals), nb, k, int(recs["seq"][-1]), self.lost), t.tobytes()]
         self.lost = 0
         for name in self.signals:
-            x = recs[name].astype("<f4").reshape(nb, k)
+            src = self.DERIVED[name](recs) if name in self.DERIVED else recs[name]
+            x = src.astype("<f4").reshape(nb, k)
             parts.append(np.nanmin(x, axis=1).tobytes() if k > 1 else x[:, 0].tobytes())
             parts.append(np.nanmax(x, axis=1).tobytes() if k > 1 else x[:, 0].tobytes())
         return b"".join(parts)
 
     async def _receive(self) -> None:
         while True:
-            text = await self.ws.receive_text()
+            msg = await self.ws.receive()
+            if msg.get("type") == "websocket.disconnect":
+                return
+            text = msg.get("text")
+            if text is None or len(text) > 65536:
+                await self.ws.send_text(json.dumps({"type": "error", "detail": "send subscriptions as JSON text "
+                                                    "(at most 64 KiB)"}))
+                continue
             try:
-                msg = json.loads(text)
+                sub = json.loads(text)
             except json.JSONDecodeError:
                 await self.ws.send_text(json.dumps({"type": "error", "detail": "not JSON"}))
                 continue
-            err = self.subscribe(msg)
+            err = self.subscribe(sub)
             if err:
                 await self.ws.send_text(json.dumps({"type": "error", "detail": err}))
 

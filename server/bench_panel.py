@@ -118,9 +118,9 @@ def ws_latency(url: str, seg: Any, seconds: float) -> dict[str, Any]:
 
 def _clock_offset_ns(page: Any) -> tuple[float, float]:
     """Browser epoch clock minus Python's time.time_ns(), and the uncertainty (half the
-    round trip), best of 20 tries."""
+    round trip), best of 60 tries."""
     best = None
-    for _ in range(20):
+    for _ in range(60):
         t0 = time.time_ns()
         b = page.evaluate("performance.timeOrigin + performance.now()")
         t1 = time.time_ns()

@@ -93,6 +93,14 @@ def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host:
         return Response(content=body, status_code=status, headers=out)
 
     async def relay(ws: WebSocket, path: str) -> None:
+        # the HTTP middleware does not see websockets: apply the app's token and origin rules
+        guard = getattr(ws.app.state, "token_ok", None)
+        origin = ws.headers.get("origin")
+        host = ws.headers.get("host", "")
+        if (guard is not None and not guard(ws.headers, ws.query_params, ws.cookies)) or (
+                origin and origin.split("://", 1)[-1] != host and origin not in getattr(ws.app.state, "cors_origins", ())):
+            await ws.close(code=1008)
+            return
         query = ws.url.query
         url = f"{ws_base}/{path}" + (f"?{query}" if query else "")
         subprotocols = list(ws.scope.get("subprotocols") or [])

@@ -157,7 +157,8 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
     exe = REPO / ".venv" / "bin" / "sealab"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "server.cli"]
     with open(log_path, "wb") as logf:
-        proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--shm", shm, *extra], cwd=REPO,
+        proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--shm", shm,
+                                 "--recordings", str(log_dir / "recordings"), *extra], cwd=REPO,
                                 stdout=logf, stderr=subprocess.STDOUT)
     srv = Server(proc, port, shm, log_path, auth_token)
     try:

@@ -317,3 +317,44 @@ def test_experiment_runs_a_preset_and_returns_its_metrics(api):
                                                "gains": {"position.rho_Nm": 0.03}}).json()
     assert custom["state"] == "done" and custom["metrics"]["rms_error"] < 0.02
     tc.delete(f"/api/recordings/{run['recording']}")
+
+
+def test_malformed_stream_messages_get_errors_and_the_stream_survives(api):
+    """test that non-JSON, binary, ill-typed or out-of-range subscriptions get an error and the connection keeps streaming"""
+    tc, hub = api
+    bad = ["not json", "[1, 2]", '{"signals": "q_rad"}', '{"signals": []}', '{"signals": ["q_rad"], "rate_hz": 1e9}',
+           '{"signals": ["q_rad"], "rate_hz": NaN}', '{"signals": ["q_rad"], "buckets_per_s": -1}',
+           '{"signals": ["q_rad", 5]}', '{"signals": ["q_rad"], "rate_hz": true}', "x" * 70000]
+    with tc.websocket_connect("/ws/stream") as ws:
+        ws.send_text(json.dumps({"signals": ["q_rad"], "rate_hz": 30}))
+        for text in bad:
+            ws.send_text(text)
+        ws.send_bytes(b"\x00\x01binary")
+        errors, frames = 0, 0
+        t_end = time.monotonic() + 5
+        while time.monotonic() < t_end and (errors < len(bad) + 1 or frames < 3):
+            msg = ws.receive()
+            if msg.get("text") and json.loads(msg["text"])["type"] == "error":
+                errors += 1
+            elif msg.get("bytes"):
+                frames += 1
+        assert errors == len(bad) + 1
+        assert frames >= 3  # the first, valid subscription still streams
+
+
+def test_stream_history_and_derived_error_signals(api):
+    """test that history_s fills the first frame with the past and the derived error is q_des − q per record"""
+    tc, hub = api
+    tc.post("/api/presets/fig4b")
+    time.sleep(1.5)
+    names = ["q_des_rad", "q_rad", "e_q_rad"]
+    with tc.websocket_connect("/ws/stream") as ws:
+        ws.send_text(json.dumps({"signals": names, "rate_hz": 10, "buckets_per_s": 2000, "history_s": 1.0}))
+        while True:
+            msg = ws.receive()
+            if msg.get("bytes"):
+                f = decode(msg["bytes"], names)
+                break
+    assert f["k"] == 1 and f["nb"] >= 1900  # a second of history at once
+    q_des, q, e = f["q_des_rad"][0], f["q_rad"][0], f["e_q_rad"][0]
+    np.testing.assert_allclose(e, q_des.astype(np.float64) - q, atol=1e-6)

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from tests.browser_helpers import REPO, chromium_missing, sealab_server, wait_until
+from tests.browser_helpers import REPO, chromium, chromium_missing, sealab_server, wait_until
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")
 
@@ -240,3 +240,28 @@ def test_panel_with_token(panel, tmp_path_factory):
             assert errors == []
         finally:
             page.close()
+
+
+def test_recording_and_experiment_from_the_panel(server, panel):
+    """test that Record/Stop in the panel makes a listed recording and Run executes a preset whose metrics appear."""
+    page = panel
+    page.fill("#recordings input[aria-label='recording name']", "panel rec")
+    page.click("#rec-toggle")
+    wait_until(lambda: server.get("/api/recordings")["active"] == "panel_rec.mcap", what="recording started")
+    time.sleep(1.0)
+    page.click("#rec-toggle")
+    wait_until(lambda: server.get("/api/recordings")["active"] is None, what="recording stopped")
+    rec = {r["name"]: r for r in server.get("/api/recordings")["recordings"]}["panel_rec.mcap"]
+    assert rec["samples"] > 1000 and rec["drops"] == 0
+    wait_until(lambda: page.locator("#rec-list tr[data-name='panel_rec.mcap'] a").count() == 1,
+               what="recording listed with a download link")
+    page.select_option("#experiments select", "fig6a")
+    page.fill("#experiments input[type='number']", "2")
+    page.click("#exp-run")
+    wait_until(lambda: server.get("/api/experiments") and server.get("/api/experiments")[0]["state"] == "done",
+               timeout_s=60, what="experiment done")
+    run = server.get("/api/experiments")[0]
+    assert run["metrics"]["rms_error"] > 0
+    wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(),
+               what="experiment listed as done")
+    assert not page.errors, page.errors

@@ -75,3 +75,18 @@ def test_loopback_detection():
     """test that only loopback addresses count as local (others need a token)"""
     assert _is_loopback("127.0.0.1") and _is_loopback("::1") and _is_loopback("localhost") and _is_loopback("127.5.5.5")
     assert not _is_loopback("0.0.0.0") and not _is_loopback("192.168.1.10") and not _is_loopback("example.org")
+
+
+def test_viser_proxy_needs_the_token_too(loop_hub, tmp_path):
+    """test that the 3D view's proxied websocket is refused without the token, and that ?token= on the page sets a cookie for it"""
+    from .serve_helpers import free_port
+
+    app = create_app(loop_hub, token="tok-12345", viser_port=free_port(), recordings_dir=tmp_path)
+    with TestClient(app) as tc:
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with tc.websocket_connect("/viser") as ws:
+                ws.receive()
+        assert exc.value.code == 1008
+        assert tc.get("/viser/").status_code == 401
+        r = tc.get("/viser/?token=tok-12345")  # viser is not running: 502, but the cookie is set
+        assert r.status_code == 502 and "sealab_token" in r.headers.get("set-cookie", "")

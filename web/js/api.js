@@ -115,4 +115,6 @@ export const api = {
   takeControl: () => call("POST", "/api/control/take"),
   releaseControl: () => call("POST", "/api/control/release"),
   runPreset: (name, settings) => call("POST", `/api/presets/${encodeURIComponent(name)}`, settings ? { settings } : {}),
+  /** Any endpoint (recordings, experiments): same headers and error handling. */
+  raw: (method, path, body) => call(method, path, body),
 };

@@ -8,6 +8,7 @@ import { GainsPanel } from "./gains.js";
 import { Controls } from "./controls.js";
 import { ViserPane } from "./viser.js";
 import { $, fmt, toast } from "./ui.js";
+import { mountRecordings } from "./recordings.js";
 
 const params = new URLSearchParams(location.search);
 /** Window length (s) -> buckets per second of loop time: ~2000 buckets per window, each a
@@ -106,5 +107,7 @@ document.addEventListener("keydown", (e) => {
   else if (e.key === "?") $("#shortcuts").toggleAttribute("open");
 });
 
+const lower = mountRecordings();
+
 // for the browser tests and server/bench_panel.py
-window.__sealab = { ring, plots, stream, controls, gains, reference, viser, summary: () => ({ ...plots.summary(), stream: { ...stream.stats } }) };
+window.__sealab = { ring, plots, stream, controls, gains, reference, viser, lower, summary: () => ({ ...plots.summary(), stream: { ...stream.stats } }) };

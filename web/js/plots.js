@@ -67,9 +67,10 @@ export const PLOTS = [
 export const STREAM_SIGNALS = [
   "q_rad", "q_true_rad", "q_des_rad", "tau_m_applied_Nm", "tau_m_Nm", "tau_s_Nm", "tau_s_true_Nm",
   "tau_s_des_Nm", "d2_hat_rad_s2", "d4_hat_rad_s2", "d_force_hat_rad_s2", "lateness_ns", "compute_ns",
+  "e_q_rad", "e_q_true_rad", "e_tau_s_Nm", "e_tau_s_true_Nm",
 ];
 
-/** Add derived signals to a decoded frame (in place): tracking errors and timing in µs. */
+/** Add derived signals to a decoded frame (in place): the true tracking errors and timing in µs. */
 export function deriveSignals(frame) {
   const B = frame.buckets;
   const get = (n) => frame.index[n];
@@ -78,23 +79,12 @@ export function deriveSignals(frame) {
     frame.min.push(lo);
     frame.max.push(hi ?? lo);
   };
-  const mid = (n, b) => {
-    const s = get(n);
-    return s === undefined ? NaN : 0.5 * (frame.min[s][b] + frame.max[s][b]);
-  };
-  // tracking errors from bucket midpoints (the stream carries min/max per bucket only; at
-  // 2-20 ticks per bucket the midpoint difference is the error within the reference motion
-  // of one bucket)
-  const eq = new Float32Array(B);
-  const et = new Float32Array(B);
-  for (let b = 0; b < B; b++) {
-    let q = mid("q_true_rad", b);
-    if (!Number.isFinite(q)) q = mid("q_rad", b);
-    eq[b] = mid("q_des_rad", b) - q;
-    et[b] = mid("tau_s_des_Nm", b) - mid("tau_s_Nm", b);
-  }
-  add("e_q_rad", eq);
-  add("e_tau_s_Nm", et);
+  // tracking errors: computed by the server per record before the bucket's min/max, so
+  // within-bucket extremes are exact; the true error where the simulator gives it
+  const eTrue = get("e_q_true_rad");
+  if (eTrue !== undefined && B > 0 && Number.isFinite(frame.min[eTrue][B - 1])) frame.index.e_q_rad = eTrue;
+  const fTrue = get("e_tau_s_true_Nm");
+  if (fTrue !== undefined && B > 0 && Number.isFinite(frame.min[fTrue][B - 1])) frame.index.e_tau_s_Nm = fTrue;
   for (const [src, dst] of [["lateness_ns", "lateness_us"], ["compute_ns", "compute_us"]]) {
     const s = get(src);
     if (s === undefined) continue;

@@ -122,6 +122,9 @@ export class StreamClient {
 
   sendSubscription() {
     if (!this.ws || this.ws.readyState !== WebSocket.OPEN) return;
-    this.ws.send(JSON.stringify({ signals: this.signals, rate_hz: this.rateHz, buckets_per_s: this.bucketsPerS }));
+    const sub = { signals: this.signals, rate_hz: this.rateHz, buckets_per_s: this.bucketsPerS };
+    // the first subscription asks for the recent past too, so the plots open full
+    if (!this.historySent) { sub.history_s = this.historyS ?? 10; this.historySent = true; }
+    this.ws.send(JSON.stringify(sub));
   }
 }
