@@ -198,13 +198,12 @@ class ControlStack:
     def step(self, t_s: float, q_meas_rad: float, theta_meas_rad: float) -> float:
         """One tick from encoder angles (rad, link side) to the motor torque (N·m)."""
         o = self.out
-        T = self.T
         q = q_meas_rad
         th = theta_meas_rad
+        if not (math.isfinite(q) and math.isfinite(th)):  # before any filter state is touched
+            raise ValueError("non-finite encoder reading")
         qd = self.dq(q)
         thd = self.dth(th)
-        if not (math.isfinite(q) and math.isfinite(th)):
-            raise ValueError("non-finite encoder reading")
         if self._pending_reinit:
             self._reinit(q, th)
         # observer inputs: the mean known acceleration over the last tick (see observers.py;

@@ -9,9 +9,7 @@ parameters, environment, disturbances, a ρ schedule, duration and the metrics w
 
 from __future__ import annotations
 
-import copy
-import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -19,10 +17,10 @@ import numpy as np
 from .controllers import ControlStack
 from .disturbances import DisturbanceSet, disturbance_from_dict
 from .metrics import compute_metrics
-from .params import (ControllerConfig, ForceGains, ParameterError, PlantParams, PositionGains,
+from .params import (ControllerConfig, ParameterError, PlantParams, PositionGains,
                      flatten, with_updates)
 from .plant import Environment, FreeMotion, Human, Plant, Wall
-from .references import Reference, Sine, Step, reference_from_dict
+from .references import Reference, reference_from_dict
 from .sensors import quantize
 
 __all__ = ["Scenario", "SimResult", "simulate", "PRESETS", "get_preset", "apply_settings", "ALIASES",

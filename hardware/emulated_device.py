@@ -529,3 +529,57 @@ def _sleep_until(t_s: float) -> None:
         if dt <= 0:
             return
         time.sleep(dt)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The emulated SEA as a process of its own, on a bus between processes:
+
+        python -m hardware.emulated_device --interface sealab-tcp --channel 127.0.0.1:29536 --listen
+
+    It prints one JSON line every ``--status-interval`` s — ``{"t_s": monotonic s, "state",
+    "fault", "tau_Nm": applied torque}`` — and stops on SIGTERM/SIGINT.  Killing the host's
+    control process leaves this one running: its watchdog then zeroes the torque.
+    """
+    import argparse
+    import json
+    import signal
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m hardware.emulated_device", description=main.__doc__)
+    p.add_argument("--interface", default="sealab-tcp")
+    p.add_argument("--channel", required=True)
+    p.add_argument("--listen", action="store_true", help="accept the host's connection (sealab-tcp)")
+    p.add_argument("--bitrate", type=int, default=1_000_000)
+    p.add_argument("--tick-rate", type=float, default=2000.0)
+    p.add_argument("--status-interval", type=float, default=0.005, help="s between status lines")
+    p.add_argument("--rt-priority", type=int, default=70, help="SCHED_FIFO priority where permitted (firmware is real-time)")
+    p.add_argument("--cpu", type=int, default=0, help="CPU to run on (the control loop takes the last one)")
+    args = p.parse_args(argv)
+    import os
+
+    try:  # like a driver's firmware: real-time, and off the control loop's CPU
+        os.sched_setaffinity(0, {args.cpu})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+    except (OSError, AttributeError, ValueError) as exc:
+        print(f"emulated device: warning: no real-time scheduling ({exc})", file=sys.stderr)
+    extra = {"listen": True} if args.listen else {}
+    dev = EmulatedSeaDevice(interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+                            tick_rate_hz=args.tick_rate, **extra)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    dev.start()
+    try:
+        while not stop.is_set():
+            print(json.dumps({"t_s": time.monotonic(), "state": dev.state.name, "fault": dev.fault_code.name,
+                              "tau_Nm": dev.applied_torque_Nm}), flush=True)
+            stop.wait(args.status_interval)
+    except BrokenPipeError:
+        pass
+    finally:
+        dev.stop()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

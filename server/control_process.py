@@ -139,6 +139,7 @@ class ControlLoop:
         self._ready: collections.deque = collections.deque()
         self._worker: threading.Thread | None = None
         self._worker_stop = threading.Event()
+        self._wake = threading.Event()  # the loop wakes the worker: a command, an ack, a status
         self._status_dirty = True
         self._acks: collections.deque = collections.deque()
 
@@ -457,13 +458,13 @@ class ControlLoop:
         self._status_dirty = True
         self._pending_ack = (version, status, message)
 
-    def start_worker(self, poll_s: float = 200e-6) -> None:
+    def start_worker(self, poll_s: float = 0.05) -> None:
         """Prepare commands in a background thread (used by :meth:`run`).
 
         The thread leaves the loop's CPU (affinity is per thread on Linux).  It shares the
         GIL with the loop, so it must never be preempted while holding it: when the loop runs
         SCHED_FIFO, the worker runs SCHED_FIFO too, ten levels below, on the other CPUs
-        (its work is short: a poll every 200 µs, a command's preparation now and then)."""
+        (its work is short and rare: woken by the loop for a command, an ack or a status)."""
         loop_cpus = os.sched_getaffinity(0)
         try:
             loop_policy = os.sched_getscheduler(0)
@@ -482,7 +483,11 @@ class ControlLoop:
                     os.sched_setaffinity(0, others)
             except (OSError, AttributeError):
                 pass
+            # event-driven: the worker takes the GIL only when the loop has something for it
+            # (a new command, an ack, a changed status), never on a timer of its own
             while not self._worker_stop.is_set():
+                self._wake.wait(poll_s)
+                self._wake.clear()
                 self.poll_and_prepare()
                 if self._status_dirty or self._acks:
                     acks = []
@@ -491,7 +496,6 @@ class ControlLoop:
                     self.publish_status()
                     for ack in acks:
                         self.seg.ack_command(*ack)
-                time.sleep(poll_s)
 
         self._worker_stop.clear()
         self._worker = threading.Thread(target=work, name="sealab-commands", daemon=True)
@@ -499,6 +503,7 @@ class ControlLoop:
 
     def stop_worker(self) -> None:
         self._worker_stop.set()
+        self._wake.set()
         if self._worker is not None:
             self._worker.join(timeout=1.0)
             self._worker = None
@@ -513,6 +518,8 @@ class ControlLoop:
         self.t_s = self.ticks * self.T
         if self._worker is None:
             self.poll_and_prepare()
+        elif self.seg.command_pending():
+            self._wake.set()
         if self._ready:
             self.apply_ready()
         b = self.backend
@@ -614,6 +621,9 @@ class ControlLoop:
                 self.seg.ack_command(*ack)
             else:  # the worker publishes the new status first, then acks
                 self._acks.append(ack)
+                self._wake.set()
+        elif self._status_dirty and self._worker is not None:
+            self._wake.set()
 
     def run(self, *, duration_s: float | None = None, stop: Callable[[], bool] = lambda: False,
             spin_ns: int = 150_000) -> None:
@@ -721,7 +731,7 @@ def run_process(args: argparse.Namespace) -> int:
         loop = ControlLoop(backend, seg, tick_rate_hz=rate)  # run() opens the backend
         print(f"sealab control: {args.backend} backend at {rate:g} Hz, shared memory {args.shm!r}, pid {os.getpid()}",
               file=sys.stderr, flush=True)
-        loop.run(duration_s=args.duration, stop=lambda: stop_flag["stop"])
+        loop.run(duration_s=args.duration, stop=lambda: stop_flag["stop"], spin_ns=int(args.spin_us * 1000))
     finally:
         try:
             backend.close()
@@ -740,6 +750,8 @@ def add_control_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the loop to (default: the last)")
     p.add_argument("--no-rt", action="store_true", help="no real-time scheduling or pinning")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.add_argument("--spin-us", type=float, default=float(os.environ.get("SEALAB_SPIN_US", 150)),
+                   help="busy-wait this long before each deadline, µs (more: fewer late wake-ups, more CPU)")
 
 
 def register(sub: Any) -> None:

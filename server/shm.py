@@ -656,6 +656,10 @@ class StateSegment:
                 fcntl.flock(shm._fd, fcntl.LOCK_UN)  # noqa: SLF001
         return int(version)
 
+    def command_pending(self) -> bool:
+        """*Loop side*: a command newer than the last one read is waiting (one compare)."""
+        return self._cmd_version.value != self._seen_version
+
     def poll_command(self, *, retries: int = 8) -> tuple[int, dict[str, Any]] | None:
         """*Loop side*: return ``(version, payload)`` of a command newer than the last seen one.
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import time
 
 import pytest
@@ -13,7 +12,7 @@ import pytest
 from server.mcap_io import read_recording, recover
 from server.shm import StateSegment
 
-from .serve_helpers import kill_control_processes, serve, start_serve, stop, wait_ready
+from .serve_helpers import serve, start_serve, stop, wait_ready
 
 
 def _control_pid(shm: str) -> int:
@@ -82,3 +81,55 @@ def test_killed_control_process_is_shown_and_commands_refused(tmp_path):
         assert api.get("/api/status").json()["alive"] is False
         r = api.put("/api/mode", json={"mode": "position"})
         assert r.status_code == 503 and "not running" in r.json()["detail"]
+
+
+def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_torque():
+    """test that with the emulated SEA in a process of its own (loopback CAN), kill -9 of the control process makes the device's watchdog zero the torque within its timeout"""
+    import subprocess
+    import sys
+    import uuid
+
+    from server.client import LoopClient
+
+    from .serve_helpers import free_port
+
+    port = free_port()
+    shm = f"sealab-can-{uuid.uuid4().hex[:8]}"
+    dev = subprocess.Popen([sys.executable, "-m", "hardware.emulated_device", "--channel", f"127.0.0.1:{port}",
+                            "--listen", "--status-interval", "0.002"], stdout=subprocess.PIPE, text=True)
+    ctl = None
+    try:
+        first = json.loads(dev.stdout.readline())  # the device is up and listening
+        assert first["state"] in ("UNCONFIGURED", "DISABLED")
+        ctl = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", shm, "--backend", "can",
+                                "--backend-options", json.dumps({"interface": "sealab-tcp",
+                                                                 "channel": f"127.0.0.1:{port}"})])
+        client = LoopClient.attach(shm, timeout_s=20)
+        client.command({"op": "preset", "name": "fig4b"})  # position control: the weight needs torque
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            st = json.loads(dev.stdout.readline())
+            if st["state"] == "ENABLED" and abs(st["tau_Nm"]) > 0.01:
+                break
+        else:
+            pytest.fail(f"the device never applied torque: {st}")
+        os.kill(ctl.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        while True:
+            st = json.loads(dev.stdout.readline())
+            if st["tau_Nm"] == 0.0 and st["state"] != "ENABLED":
+                break
+            assert time.monotonic() - t_kill < 2.0, st
+        elapsed = st["t_s"] - t_kill
+        # the watchdog is 50 ms; the status line comes every 2 ms on a busy 2-core machine
+        assert elapsed < 0.05 + 0.1, elapsed
+        assert st["fault"] == "WATCHDOG"
+        client.close()
+    finally:
+        for p in (ctl, dev):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        from .serve_helpers import kill_control_processes
+
+        kill_control_processes(shm)
