@@ -214,3 +214,17 @@ def test_frame_bits_and_times() -> None:
     assert frame_time_s(4, 500_000) == pytest.approx(190e-6)
     with pytest.raises(ValueError):
         frame_bits(9)
+
+
+def test_tcp_transport_refuses_non_loopback_addresses():
+    """test that the between-process CAN transport only accepts loopback host:port channels"""
+    import pytest
+
+    from hardware.tcpcan import parse_channel
+
+    assert parse_channel("127.0.0.1:29536") == ("127.0.0.1", 29536)
+    assert parse_channel("localhost:1") == ("localhost", 1)
+    assert parse_channel("[::1]:5000") == ("::1", 5000)
+    for bad in ("10.0.0.1:5000", "192.168.1.2:1", "example.org:80", "127.0.0.1", "127.0.0.1:0", 5):
+        with pytest.raises(ValueError):
+            parse_channel(bad)
