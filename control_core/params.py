@@ -376,8 +376,10 @@ class SafetyLimits:
     """Limits the control loop enforces every tick; a violation latches a fault.
 
     Torque commands are clamped to ``ControllerConfig.tau_max_Nm`` (never a fault); a
-    non-finite command, a link angle outside [``q_min_rad``, ``q_max_rad``] or a spring
-    deflection |θ − q| above ``deflection_max_rad`` is.
+    non-finite command or encoder reading always is, and while a controller runs (position
+    or force mode) so is a link angle outside [``q_min_rad``, ``q_max_rad``] or a spring
+    deflection |θ − q| above ``deflection_max_rad``.  In idle no torque is applied, so a
+    weight that swings past the limits latches nothing; entering a mode there latches at once.
     """
 
     q_min_rad: float = -3.0

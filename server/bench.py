@@ -106,10 +106,13 @@ def _proc_cpu_s(pid: int) -> float:
 
 
 def bench_loop(args: Any) -> dict[str, Any]:
-    """``sealab bench loop``: the control process on the simulator (running fig4b) for
-    ``--seconds`` while another process reads the ring at 100 Hz; then cyclictest for the
-    same time on the same CPU.  Lateness, missed deadlines, compute time, CPU use, command
-    latency and ring read cost."""
+    """``sealab bench loop``: the control process on the simulator (running fig4b).
+
+    Phase 1, ``--seconds`` (default 60): only another process reads the ring at 100 Hz (the
+    issue's condition); this process drains the ring once a second to keep every tick's
+    lateness and compute time.  Phase 2, 10 s: commands every 100 ms (apply delay in ticks,
+    ``wait_applied`` latency) and reads of the latest 1000 samples from this process.  Then
+    cyclictest for the same time as phase 1 on the same CPU, for the ratio."""
     import multiprocessing as mp
     import subprocess
     import sys
@@ -124,47 +127,47 @@ def bench_loop(args: Any) -> dict[str, Any]:
     name = f"sealab-bench-{uuid.uuid4().hex[:8]}"
     cpu = (os.cpu_count() or 1) - 1
     proc = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", name, "--cpu", str(cpu),
-                             "--duration", str(seconds + 30)], stderr=subprocess.PIPE, text=True)
+                             "--duration", str(seconds + 60)], stderr=subprocess.PIPE, text=True)
     out: dict[str, Any] = {}
     try:
         client = LoopClient.attach(name, timeout_s=20)
         client.command({"op": "preset", "name": "fig4b"})
-        reader = mp.get_context("spawn").Process(target=_reader_process, args=(name, seconds + 2))
+        reader = mp.get_context("spawn").Process(target=_reader_process, args=(name, seconds + 15))
         reader.start()
         time.sleep(1.0)  # let the reader attach
         seg = client.seg
+        # -- phase 1: lateness while another process reads at 100 Hz --------------------------
         seq = seg.write_count
         lat, comp = [], []
-        cmd_ticks, wait_ms, read_ms = [], [], []
         cpu0, t0 = _proc_cpu_s(proc.pid), time.monotonic()
-        end = t0 + seconds
-        rho = 0.02
-        next_cmd = t0 + 0.25
-        while time.monotonic() < end:
-            now = time.monotonic()
-            if now >= next_cmd:
-                next_cmd = now + 0.25
-                rho = 0.03 if rho == 0.02 else 0.02
-                before = seg.write_count
-                t_send = time.perf_counter()
-                v = client.command({"op": "params", "set": {"position.rho_Nm": rho}})
-                wait_ms.append((time.perf_counter() - t_send) * 1e3)
-                recs = client.window(200)
-                hit = recs["seq"][recs["cmd_version"] >= v]
-                if hit.size:
-                    cmd_ticks.append(int(hit[0]) - before + 1)
-            t_r = time.perf_counter()
-            client.window(1000)
-            read_ms.append((time.perf_counter() - t_r) * 1e3)
+        while time.monotonic() - t0 < seconds:
+            time.sleep(1.0)
             res = seg.since(seq)
-            seq = res.last_seq
+            seq = res.last_seq + 1 if res.records.size else seq
             if res.records.size:
                 lat.append(res.records["lateness_ns"].copy())
                 comp.append(res.records["compute_ns"].copy())
-            time.sleep(0.05)
         cpu_s = _proc_cpu_s(proc.pid) - cpu0
         wall = time.monotonic() - t0
-        reader.join(timeout=5)
+        # -- phase 2: commands and reads ------------------------------------------------------
+        cmd_ticks, wait_ms, read_ms = [], [], []
+        rho = 0.02
+        t1 = time.monotonic()
+        while time.monotonic() - t1 < 10.0:
+            rho = 0.03 if rho == 0.02 else 0.02
+            before = seg.write_count
+            t_send = time.perf_counter()
+            v = client.command({"op": "params", "set": {"position.rho_Nm": rho}})
+            wait_ms.append((time.perf_counter() - t_send) * 1e3)
+            recs = client.window(200)
+            hit = recs["seq"][recs["cmd_version"] >= v]
+            if hit.size:
+                cmd_ticks.append(int(hit[0]) - before + 1)
+            t_r = time.perf_counter()
+            client.window(1000)
+            read_ms.append((time.perf_counter() - t_r) * 1e3)
+            time.sleep(0.1)
+        reader.join(timeout=20)
         lat_a = np.concatenate(lat) / 1e3
         comp_a = np.concatenate(comp) / 1e3
         period_us = 1e6 / seg.tick_rate_hz

@@ -551,7 +551,11 @@ class ControlLoop:
                 self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
             else:
                 s = self.safety
-                if not (s.q_min_rad <= q <= s.q_max_rad):
+                # position and deflection limits guard a running controller; in idle the
+                # backend applies no torque (a falling weight may swing past the limits)
+                if stack.mode == "idle":
+                    pass
+                elif not (s.q_min_rad <= q <= s.q_max_rad):
                     self.latch(Fault.POSITION_LIMIT, f"link angle {q:.3f} rad outside [{s.q_min_rad}, {s.q_max_rad}]")
                 elif abs(th - q) > s.deflection_max_rad:
                     self.latch(Fault.DEFLECTION_LIMIT, f"spring deflection {th - q:.3f} rad beyond ±{s.deflection_max_rad}")

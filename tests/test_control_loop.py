@@ -115,10 +115,13 @@ def test_fault_latches_safe_stops_and_clears(loop):
     assert loop.seg.fault & int(Fault.DEFLECTION_LIMIT)
     status, msg = send(loop, {"op": "mode", "mode": "position"})
     assert status == ACK_REFUSED and "DEFLECTION_LIMIT" in msg
-    # clearing while the cause persists re-latches at once
+    # cleared while the cause persists: idle applies no torque, but a controller re-latches at once
     send(loop, {"op": "clear_fault"})
     run(loop, 2)
-    assert loop.fault & Fault.DEFLECTION_LIMIT
+    assert loop.fault == 0
+    send(loop, {"op": "mode", "mode": "position"})
+    run(loop, 2)
+    assert loop.fault & Fault.DEFLECTION_LIMIT and loop.stack.mode == "idle"
     send(loop, {"op": "safety", "set": {"deflection_max_rad": 0.25}})
     send(loop, {"op": "clear_fault"})
     run(loop, 2)
