@@ -138,7 +138,7 @@ class CanBackend(Backend):
         feedback_timeout_s: an answer is missing when it has not arrived this long after
             its command was sent, s (default 1.2 tick periods: ``read()`` waits at most
             ~0.2 period past the nominal tick for a late frame).
-        max_missed: missing answers in a row that fault the backend (default 20 = 10 ms at 2 kHz).
+        max_missed: missing answers in a row that fault the backend (default 40 = 20 ms at 2 kHz).
         handshake_timeout_s: time the start-up handshake may take, s.
 
     Raises (constructor): ``ValueError`` for a bad parameter; ``open()`` raises
@@ -152,7 +152,7 @@ class CanBackend(Backend):
                  bitrate: int | None = None, node_id: int = 1, tick_rate_hz: float = 2000.0,
                  sensors: SensorParams | None = None, tau_max_Nm: float = 8.0,
                  watchdog_timeout_s: float = 0.050, feedback_timeout_s: float | None = None,
-                 max_missed: int = 20, handshake_timeout_s: float = 0.5, **bus_kwargs: Any) -> None:
+                 max_missed: int = 40, handshake_timeout_s: float = 0.5, **bus_kwargs: Any) -> None:
         super().__init__()
         if not (isinstance(node_id, int) and 1 <= node_id <= 15):
             raise ValueError(f"node_id must be an integer in 1..15, got {node_id!r}")

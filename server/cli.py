@@ -294,6 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="skip the slow parts")
     b.add_argument("--clients", type=int, default=20, help="load: streaming WebSocket clients")
     b.add_argument("--rps", type=float, default=200.0, help="load: REST requests per second")
+    b.add_argument("--rt", action="store_true", help="can: run the measuring loop real-time (SCHED_FIFO)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 

@@ -104,9 +104,13 @@ class RecordingManager:
             if self.active is None:
                 raise RuntimeError("not recording")
             rec, name = self.active, self.active_name
-            self.active, self.active_name = None, None
-        summary = rec.stop()
-        self._cache.pop(name, None)
+            # the name stays "active" until the file is complete, so that a listing meanwhile
+            # does not read (and remember) a half-written file
+            try:
+                summary = rec.stop()
+            finally:
+                self.active, self.active_name = None, None
+                self._cache.pop(name, None)
         return {"name": name, "recording": False, **summary}
 
     def log_event(self, channel: str, payload: dict[str, Any]) -> None:
@@ -142,6 +146,7 @@ class RecordingManager:
                         "title": info.get("name", "")})
         except Exception as exc:  # noqa: BLE001 - a crashed file is listed, with the reason
             out.update({"recording": False, "error": f"unreadable ({exc}); try `sealab recover`"})
+            return out  # not remembered: it may still be being written
         self._cache[path.name] = (st.st_mtime, out)
         return out
 
