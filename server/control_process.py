@@ -141,7 +141,8 @@ class ControlLoop:
         self._worker_stop = threading.Event()
         self._wake = threading.Event()  # the loop wakes the worker: a command, an ack, a status
         self._status_dirty = True
-        self._acks: collections.deque = collections.deque()
+        self._inbox: collections.deque = collections.deque()  # costly commands for the worker
+        self._worker_busy = False
 
     # -- commands ---------------------------------------------------------------------
     def _sim(self) -> Any:
@@ -412,19 +413,29 @@ class ControlLoop:
     #: ops that may run while a fault is latched
     _FAULT_OK = ("clear_fault", "estop", "sim", "disable", "safety")
 
-    def poll_and_prepare(self) -> None:
-        """Read a new command from the block (if any), prepare it and queue it for the tick.
+    #: ops whose preparation builds costly objects (plants, stacks, random windows): they go
+    #: to the worker thread; everything else is prepared by the loop in its idle time
+    _HEAVY_OPS = ("preset",)
+    _HEAVY_SIM = ("weight", "inject", "environment")
 
-        Runs in the command worker thread (or inline from :meth:`tick` when there is none).
-        """
+    def _read_command(self) -> tuple[int, dict[str, Any]] | None:
         try:
-            got = self.seg.poll_command()
+            return self.seg.poll_command()
         except CommandDecodeError as exc:
             self._ready.append((exc.version, None, ACK_INVALID, str(exc), ()))
-            return
-        if got is None:
-            return
-        version, payload = got
+            return None
+
+    @classmethod
+    def _is_heavy(cls, payload: dict[str, Any]) -> bool:
+        ops = payload.get("ops", [payload]) if isinstance(payload, dict) else []
+        if not isinstance(ops, list):
+            return False
+        return any(isinstance(op, dict) and (op.get("op") in cls._HEAVY_OPS or
+                                             (op.get("op") == "sim" and op.get("action") in cls._HEAVY_SIM))
+                   for op in ops)
+
+    def _prepare_payload(self, version: int, payload: dict[str, Any]) -> None:
+        """Validate and prepare one command; queue it (or its refusal) for the tick."""
         shadow = self._shadow
         try:
             actions = self.prepare(payload)
@@ -439,6 +450,25 @@ class ControlLoop:
         ops = payload.get("ops", [payload])
         kinds = tuple(op.get("op") for op in ops)
         self._ready.append((version, actions, ACK_OK, "applied", kinds))
+
+    def poll_and_prepare(self) -> None:
+        """Read a new command from the block (if any), prepare it and queue it for the tick."""
+        got = self._read_command()
+        if got is not None:
+            self._prepare_payload(*got)
+
+    def take_command(self) -> None:
+        """At the start of a tick: read a new command; prepare it here if it is light and
+        nothing is queued before it (it then applies in this tick), else hand it to the
+        worker (order is kept)."""
+        got = self._read_command()
+        if got is None:
+            return
+        if self._inbox or self._worker_busy or self._is_heavy(got[1]):
+            self._inbox.append(got)
+            self._wake.set()
+        else:
+            self._prepare_payload(*got)
 
     def apply_ready(self) -> None:
         """Apply one prepared command (cheap: objects were built beforehand); queue its ack."""
@@ -459,12 +489,13 @@ class ControlLoop:
         self._pending_ack = (version, status, message)
 
     def start_worker(self, poll_s: float = 0.05) -> None:
-        """Prepare commands in a background thread (used by :meth:`run`).
+        """Prepare costly commands (presets, plant changes) in a background thread (used by
+        :meth:`run`); light ones, the status and the acks are handled by the loop itself in
+        the idle time after each record.
 
         The thread leaves the loop's CPU (affinity is per thread on Linux).  It shares the
         GIL with the loop, so it must never be preempted while holding it: when the loop runs
-        SCHED_FIFO, the worker runs SCHED_FIFO too, ten levels below, on the other CPUs
-        (its work is short and rare: woken by the loop for a command, an ack or a status)."""
+        SCHED_FIFO, the worker runs SCHED_FIFO too, ten levels below, on the other CPUs."""
         loop_cpus = os.sched_getaffinity(0)
         try:
             loop_policy = os.sched_getscheduler(0)
@@ -483,19 +514,19 @@ class ControlLoop:
                     os.sched_setaffinity(0, others)
             except (OSError, AttributeError):
                 pass
-            # event-driven: the worker takes the GIL only when the loop has something for it
-            # (a new command, an ack, a changed status), never on a timer of its own
+            # event-driven: the worker takes the GIL only when the loop hands it a costly
+            # command to prepare, never on a timer of its own
             while not self._worker_stop.is_set():
                 self._wake.wait(poll_s)
                 self._wake.clear()
-                self.poll_and_prepare()
-                if self._status_dirty or self._acks:
-                    acks = []
-                    while self._acks:
-                        acks.append(self._acks.popleft())
-                    self.publish_status()
-                    for ack in acks:
-                        self.seg.ack_command(*ack)
+                while True:
+                    self._worker_busy = True
+                    try:
+                        if not self._inbox:
+                            break
+                        self._prepare_payload(*self._inbox.popleft())
+                    finally:
+                        self._worker_busy = False
 
         self._worker_stop.clear()
         self._worker = threading.Thread(target=work, name="sealab-commands", daemon=True)
@@ -517,9 +548,9 @@ class ControlLoop:
             self.overruns += 1
         self.t_s = self.ticks * self.T
         if self._worker is None:
-            self.poll_and_prepare()
+            self.poll_and_prepare()  # ticked by hand (tests)
         elif self.seg.command_pending():
-            self._wake.set()
+            self.take_command()  # light commands: prepared here (tens of µs) and applied now
         if self._ready:
             self.apply_ready()
         b = self.backend
@@ -617,17 +648,15 @@ class ControlLoop:
         rec.compute_ns = min(clock() - t_start, 2**31 - 1)
         self.seg.commit()
         self.ticks += 1
+        # idle time after the record: publish the new state, then ack (a client that sees the
+        # ack finds the record and the status updated)
         if self._pending_ack is not None:
             ack = self._pending_ack
             self._pending_ack = None
-            if self._worker is None:  # ticked by hand (tests): publish and ack inline
-                self.publish_status()
-                self.seg.ack_command(*ack)
-            else:  # the worker publishes the new status first, then acks
-                self._acks.append(ack)
-                self._wake.set()
-        elif self._status_dirty and self._worker is not None:
-            self._wake.set()
+            self.publish_status()
+            self.seg.ack_command(*ack)
+        elif self._status_dirty:
+            self.publish_status()
 
     def run(self, *, duration_s: float | None = None, stop: Callable[[], bool] = lambda: False,
             spin_ns: int = 150_000) -> None:
