@@ -229,6 +229,7 @@ def wait_until(fn, timeout_s: float = 10.0, interval_s: float = 0.1, what: str =
         if last:
             return last
         time.sleep(interval_s)
+    what = what() if callable(what) else what  # a callable describes the state at the timeout
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what} (last: {last!r})")
 
 

@@ -215,7 +215,8 @@ def test_second_panel_takes_control(server, panel):
         second.click("#take-control")
         second.wait_for_selector("#h-control[data-state=you]", timeout=5000)
         second.click("#mode-switch [data-mode=position]")
-        wait_until(lambda: server.get("/api/status")["mode"] == "position", what="mode position from panel 2")
+        wait_until(lambda: server.get("/api/status")["mode"] == "position",
+                   what=lambda: f"mode position from panel 2 ({diag(second)}; status {server.get('/api/status')})")
     finally:
         second.close()  # its stream closes: the lease is released
     first.wait_for_selector("#h-control:not([data-state=other])", timeout=10000)
@@ -245,6 +246,8 @@ def test_panel_with_token(panel, tmp_path_factory):
 def test_recording_and_experiment_from_the_panel(server, panel):
     """test that Record/Stop in the panel makes a listed recording and Run executes a preset whose metrics appear."""
     page = panel
+    if server.get("/api/status")["fault"]["bits"]:  # not this test's subject: start clean
+        server.post("/api/fault/clear")
     page.fill("#recordings input[aria-label='recording name']", "panel rec")
     page.click("#rec-toggle")
     wait_until(lambda: server.get("/api/recordings")["active"] == "panel_rec.mcap", what="recording started")
@@ -259,7 +262,7 @@ def test_recording_and_experiment_from_the_panel(server, panel):
     page.fill("#experiments input[type='number']", "2")
     page.click("#exp-run")
     wait_until(lambda: server.get("/api/experiments") and server.get("/api/experiments")[0]["state"] == "done",
-               timeout_s=60, what="experiment done")
+               timeout_s=60, what=lambda: f"experiment done ({server.get('/api/experiments')[:1]})")
     run = server.get("/api/experiments")[0]
     assert run["metrics"]["rms_error"] > 0
     wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(),
