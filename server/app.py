@@ -199,6 +199,10 @@ class WeightBody(Model):
     weight_kg: float = Field(..., ge=0, le=10, allow_inf_nan=False)
 
 
+class ResetBody(Model):
+    q0_rad: float = Field(0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+
+
 class HumanBody(Model):
     q_rad: float | None = Field(..., ge=-math.pi, le=math.pi, allow_inf_nan=False)
 
@@ -530,6 +534,10 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         except (ParameterError, ValueError, TypeError) as exc:
             raise HTTPException(422, [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]) from None
         return _sim(h, {"action": "environment", "environment": environment})
+
+    @api.post("/sim/reset", tags=["simulator"], summary="put the simulated actuator at rest at an angle")
+    def post_sim_reset(body: ResetBody, h: HubDep) -> dict[str, Any]:
+        return _sim(h, {"action": "reset", "q0_rad": body.q0_rad})
 
     @api.put("/sim/human", tags=["simulator"], summary="hold the 'human' hand at an angle (null releases)")
     def put_human(body: HumanBody, h: HubDep) -> dict[str, Any]:

@@ -128,6 +128,7 @@ class ControlLoop:
         self.cmd_version = 0
         self.missed_feedback = 0
         self._last_tau = 0.0
+        self.last_q_rad = 0.0  #: link angle of the newest reading, rad
         self._pending_ack: tuple[int, int, str] | None = None
         self.t_s = 0.0
         self.last_fault_reason = ""
@@ -192,6 +193,12 @@ class ControlLoop:
             mode = op.get("mode")
             if mode not in MODES:
                 raise CommandError(f"mode must be one of {MODES}, got {mode!r}")
+            lim = staged["safety"]
+            q = self.last_q_rad
+            if mode != "idle" and not (lim.q_min_rad <= q <= lim.q_max_rad):
+                raise CommandError(f"refused: the link is at {q:.3f} rad, outside the position limits "
+                                   f"[{lim.q_min_rad}, {lim.q_max_rad}] rad; bring it back first "
+                                   "(simulator: POST /api/sim/reset)", ACK_REFUSED)
             return [lambda: self._set_mode(mode)]
         if kind == "params":
             updates = op.get("set")
@@ -578,6 +585,7 @@ class ControlLoop:
                 tau = 0.0
         if fb is not None:
             q, th = fb.q_rad, fb.theta_rad
+            self.last_q_rad = q
             if not (math.isfinite(q) and math.isfinite(th)):
                 self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
             else:

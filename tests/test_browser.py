@@ -202,6 +202,8 @@ def test_second_panel_takes_control(server, panel):
     """test that a second panel is refused while the first holds control, says so, and can
     take control explicitly (the server's control lease)."""
     first = panel
+    # after the e-stop test the free link may have swung anywhere: put it back inside the limits
+    server.post("/api/sim/reset", {"q0_rad": 0.0})
     first.click("#mode-switch [data-mode=idle]")  # the first panel acts: it holds the lease
     wait_until(lambda: server.get("/api/status")["mode"] == "idle", what="mode idle")
     second = first.context.new_page()

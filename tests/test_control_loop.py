@@ -204,3 +204,16 @@ def test_sim_backend_runs_at_other_tick_rates():
     finally:
         b.close()
         seg.close(unlink=True)
+
+
+def test_entering_a_mode_outside_the_position_limits_is_refused(loop):
+    """test that position or force control is refused (nothing latched) while the link is beyond the limits"""
+    send(loop, {"op": "safety", "set": {"q_min_rad": 0.5, "q_max_rad": 2.0}})
+    run(loop, 10)  # the link rests at 0 rad, below q_min
+    status, msg = send(loop, {"op": "mode", "mode": "position"})
+    assert status == ACK_REFUSED and "outside the position limits" in msg
+    assert loop.fault == 0 and loop.stack.mode == "idle"
+    send(loop, {"op": "sim", "action": "reset", "q0_rad": 1.0})
+    run(loop, 3)
+    status, msg = send(loop, {"op": "mode", "mode": "position"})
+    assert status == ACK_OK, msg
