@@ -295,6 +295,7 @@ class ControlLease:
         self.holder: str | None = None
         self.since: float = 0.0
         self._lock = threading.Lock()
+        self._streams: dict[str, int] = {}
 
     def check(self, client: str | None) -> str | None:
         """None if ``client`` may act (claiming a free lease), else the refusal text."""
@@ -315,6 +316,22 @@ class ControlLease:
 
     def release(self, client: str) -> None:
         with self._lock:
+            if self.holder == client:
+                self.holder = None
+
+    def stream_opened(self, client: str) -> None:
+        with self._lock:
+            self._streams[client] = self._streams.get(client, 0) + 1
+
+    def stream_closed(self, client: str) -> None:
+        """A panel's stream closed: its lease ends unless it has another stream open (a
+        reconnect, a second tab of the same panel)."""
+        with self._lock:
+            n = self._streams.get(client, 0) - 1
+            if n > 0:
+                self._streams[client] = n
+                return
+            self._streams.pop(client, None)
             if self.holder == client:
                 self.holder = None
 
@@ -577,11 +594,13 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
             return
         await ws.accept()
         client = _client_id(ws.query_params.get("client"))
+        if client is not None:
+            app.state.lease.stream_opened(client)
         try:
             await Streamer(app.state.hub, ws).run()
         finally:
             if client is not None:
-                app.state.lease.release(client)
+                app.state.lease.stream_closed(client)
 
     # -- viser ---------------------------------------------------------------------------
     if viser_port is not None:

@@ -208,8 +208,12 @@ def test_second_panel_takes_control(server, panel):
     wait_until(lambda: server.get("/api/status")["mode"] == "idle", what="mode idle")
     second = first.context.new_page()
     try:
+        second.toasts = []
+        second.on("console", lambda m: second.toasts.append(m.text) if "toast" in m.text else None)
         second.goto(server.url + "?viser=0")
         second.wait_for_function("window.__sealab !== undefined", timeout=15000)
+        second.evaluate("""() => new MutationObserver((ms) => ms.forEach((m) => m.addedNodes.forEach((n) =>
+            console.log('toast: ' + n.textContent)))).observe(document.querySelector('#toasts'), {childList: true})""")
         second.wait_for_selector("#h-control[data-state=other]", timeout=10000)
         second.click("#mode-switch [data-mode=position]")
         second.wait_for_selector("#take-control:not([hidden])", timeout=5000)
@@ -218,7 +222,8 @@ def test_second_panel_takes_control(server, panel):
         second.wait_for_selector("#h-control[data-state=you]", timeout=5000)
         second.click("#mode-switch [data-mode=position]")
         wait_until(lambda: server.get("/api/status")["mode"] == "position",
-                   what=lambda: f"mode position from panel 2 ({diag(second)}; status {server.get('/api/status')})")
+                   what=lambda: (f"mode position from panel 2 ({diag(second)}; toasts seen {second.toasts}; "
+                                 f"control {server.get('/api/control')}; status {server.get('/api/status')})"))
     finally:
         second.close()  # its stream closes: the lease is released
     first.wait_for_selector("#h-control:not([data-state=other])", timeout=10000)
