@@ -202,7 +202,9 @@ def test_second_panel_takes_control(server, panel):
     """test that a second panel is refused while the first holds control, says so, and can
     take control explicitly (the server's control lease)."""
     first = panel
-    # after the e-stop test the free link may have swung anywhere: put it back inside the limits
+    # the fig4b preset's random torque may still be acting on the free (idle) link and have
+    # spun it beyond the position limits: remove it and put the link back
+    server.http.delete("/api/sim/disturbances").raise_for_status()
     server.post("/api/sim/reset", {"q0_rad": 0.0})
     first.click("#mode-switch [data-mode=idle]")  # the first panel acts: it holds the lease
     wait_until(lambda: server.get("/api/status")["mode"] == "idle", what="mode idle")
