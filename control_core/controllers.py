@@ -90,7 +90,6 @@ class ControlStack:
         self._pending_reinit = True
         self._blend_request: bool = False
         self._seed_integral = True
-        self._last_t = 0.0
         self._build()
 
     # -- configuration ----------------------------------------------------------------
@@ -257,7 +256,6 @@ class ControlStack:
         o.saturated = sat
         self._tau_prev2 = self._tau_prev
         self._tau_prev = tau
-        self._last_t = t_s
         return tau
 
     def _blend_if_requested(self, t_s: float, q: float, qd: float, th: float, thd: float) -> None:

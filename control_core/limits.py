@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from .params import ControllerConfig, ParameterError, flatten
+from .params import ControllerConfig, ParameterError
 
 __all__ = ["Limit", "PARAM_LIMITS", "check_updates", "CHOICES"]
 
@@ -92,8 +92,3 @@ def check_updates(updates: dict[str, Any], config: ControllerConfig | None = Non
             errors["_"] = str(exc)
     return errors
 
-
-def tunable_values(config: ControllerConfig) -> dict[str, Any]:
-    """The current values of every tunable parameter."""
-    flat = flatten(config)
-    return {k: flat[k] for k in [*PARAM_LIMITS, *CHOICES]}

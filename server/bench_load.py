@@ -37,12 +37,6 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        parts = f.read().rsplit(")", 1)[1].split()
-    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
-
-
 async def _streams(port: int, n: int, seconds: float, counts: list[int]) -> None:
     import websockets
 
@@ -97,6 +91,7 @@ def _rest_load(port: int, rps: float, seconds: float, out: dict[str, Any]) -> No
 def bench_load(args: Any) -> dict[str, Any]:
     import httpx
 
+    from server.bench import _proc_cpu_s as _cpu_s
     from server.shm import StateSegment
 
     seconds = float(getattr(args, "seconds", 60.0))

@@ -23,14 +23,14 @@ from typing import Any, Callable, Sequence
 __all__ = ["main", "parse_settings", "progress_bar"]
 
 
-def _json_safe(obj: Any) -> Any:
-    """NaN/inf → None, tuples → lists, recursively (strict JSON)."""
+def json_safe(obj: Any) -> Any:
+    """NaN/inf → None, tuples → lists, recursively (strict JSON; also the control process's status)."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
@@ -117,7 +117,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         plot_run(result.signals, mode=scn.mode, title=f"{scn.name}: {scn.description}", path=args.plot,
                  window_s=scn.metrics_window(), metrics={k: metrics[k] for k in ("rms_error", "hf_torque_rms", "peak_torque")})
     if args.json:
-        print(json.dumps(_json_safe({"preset": args.preset, "params": scn.params(), "metrics": metrics})))
+        print(json.dumps(json_safe({"preset": args.preset, "params": scn.params(), "metrics": metrics})))
     else:
         print(f"{scn.name}: {scn.description}")
         print(f"paper's claim: {scn.claim}")
@@ -174,7 +174,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     wall = time.monotonic() - started
     rows = [{**c, **(m or {})} for c, m in zip(combos, results)]
     if args.json:
-        print(json.dumps(_json_safe({"preset": args.preset, "grid": grid, "wall_s": wall,
+        print(json.dumps(json_safe({"preset": args.preset, "grid": grid, "wall_s": wall,
                                       "runs": [{"settings": c, "metrics": m} for c, m in zip(combos, results)]})))
     else:
         cols = names + [c for c in METRIC_COLUMNS if any(math.isfinite(r.get(c, math.nan)) for r in rows)]
@@ -205,7 +205,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 return 2
         figures = fn(args)
     if args.json:
-        print(json.dumps(_json_safe(figures)))
+        print(json.dumps(json_safe(figures)))
     else:
         for k, v in figures.items():
             print(f"  {k:36s} {_fmt(v)}")
@@ -229,7 +229,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"sealab report: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(_json_safe(rep)))
+        print(json.dumps(json_safe(rep)))
     else:
         print(f"{args.file}: {rep.get('name', '')} ({rep.get('mode')}, {rep.get('samples')} samples, "
               f"{rep.get('drops')} dropped)")
@@ -250,7 +250,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
     except (RecordingError, OSError) as exc:
         print(f"sealab recover: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(_json_safe(info)) if args.json else
+    print(json.dumps(json_safe(info)) if args.json else
           f"recovered {info.get('samples')} samples into {info.get('path')}")
     return 0
 

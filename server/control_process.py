@@ -62,6 +62,7 @@ from control_core.params import ControllerConfig, ParameterError, SafetyLimits, 
 from control_core.references import Reference, reference_from_dict
 from control_core.scenario import Scenario, _schedule_value, apply_settings, get_preset
 from hardware import Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, create_backend
+from server.cli import json_safe as _json_clean
 from server.layout import ACK_OK, WriterState
 from server.shm import CommandDecodeError, StateSegment
 
@@ -698,17 +699,6 @@ class ControlLoop:
         finally:
             self.stop_worker()
             sys.setswitchinterval(old_interval)
-
-
-def _json_clean(obj: Any) -> Any:
-    """NaN/inf → None (strict JSON), tuples → lists."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    return obj
 
 
 def _finite(v: Any, name: str) -> float:
