@@ -311,11 +311,16 @@ class CanBackend(Backend):
         expect = self._expect
         fb_id, hb_id = self._fb_id, self._hb_id
         clock = time.monotonic_ns
+        wait_end_ns = self._wait_end_ns(deadline_ns)
         while True:
-            remaining = deadline_ns - clock()
+            remaining = wait_end_ns - clock()
             msg = self._recv(remaining * 1e-9 if remaining > 0 else 0.0)
             if msg is None:
-                break
+                later = self._wait_more_ns(wait_end_ns)
+                if later is None:
+                    break
+                wait_end_ns = later
+                continue
             aid = msg.arbitration_id
             self._account_rx(msg)
             if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -352,6 +357,15 @@ class CanBackend(Backend):
         """Whether ``msg`` is complete on the bus by ``deadline_ns`` (waiting for it if need
         be); a real bus delivers complete frames only, so always True here."""
         return True
+
+    def _wait_end_ns(self, deadline_ns: int) -> int:
+        """How long a read waits for the answer due by ``deadline_ns``: until the deadline
+        (a real bus's frames are in the receive queue by then, even if the loop came late)."""
+        return deadline_ns
+
+    def _wait_more_ns(self, wait_end_ns: int) -> int | None:
+        """After a wait that ended empty: a later end to wait until, or None (missing)."""
+        return None
 
     def _drain(self) -> None:
         while True:
@@ -528,6 +542,8 @@ class EmulatedCanBackend(CanBackend):
             processing_delay_s=processing_delay_s, **bus_kwargs)
         """The emulated device: simulator controls and device state."""
         self._clock_offset_s = time.time() - time.monotonic()
+        self._late_grace_ns = int(0.5e9 / tick_rate_hz)
+        self._extended = False
         super().__init__(interface=interface, channel=self.device.channel, bitrate=bitrate, node_id=node_id,
                          tick_rate_hz=tick_rate_hz, sensors=sensors, **kwargs, **bus_kwargs)
 
@@ -541,6 +557,23 @@ class EmulatedCanBackend(CanBackend):
             return False
         _wait_until_ns(arrival_ns)
         return True
+
+    def _wait_end_ns(self, deadline_ns: int) -> int:
+        """The emulated device runs on this machine's CPUs: when the loop itself comes past
+        the deadline (the machine stalled both), give the device up to half a period to
+        catch up.  The frame still counts as missing unless its arrival stamp (the model's
+        bus time) is within the deadline."""
+        self._extended = False
+        return max(deadline_ns, time.monotonic_ns() + self._late_grace_ns)
+
+    def _wait_more_ns(self, wait_end_ns: int) -> int | None:
+        """A wait that woke far past its end (the machine stalled during it) waits once more,
+        by the same grace, for the device thread to run."""
+        now = time.monotonic_ns()
+        if self._extended or now - wait_end_ns < self._late_grace_ns // 2:
+            return None
+        self._extended = True
+        return now + self._late_grace_ns
 
     def _open(self) -> None:
         self._clock_offset_s = time.time() - time.monotonic()

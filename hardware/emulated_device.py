@@ -25,7 +25,9 @@ delay passed and the answer frame itself been transmitted (and no earlier than t
 frame ended).  On a ``virtual`` bus the answer is sent at once, stamped with that **arrival
 time** (wall clock, ``Message.timestamp``); the receiver must not use it earlier (the
 :class:`~hardware.can_backend.EmulatedCanBackend` waits for the stamp), which keeps the
-timing exact without a second thread wake-up per tick.  On other buses (e.g. socketcan
+timing exact without a second thread wake-up per tick.  The stamp is the model's time, as a
+driver's firmware with a fixed processing time would meet it, even when this thread ran late
+(it shares the host's CPUs; ``stats.late_answers``/``max_lag_s`` count that).  On other buses (e.g. socketcan
 ``vcan0``, whose kernel stamps frames itself) the device sleeps until the arrival time
 before sending (the sleep may overshoot by the OS timer latency, never undershoot).
 
@@ -106,8 +108,13 @@ class DeviceStats:
     bus_bits: int = 0
     """Bits of every frame seen or sent (worst-case stuffing)."""
     reply_delays_s: list[float] = field(default_factory=list)
-    """Measured reply delay of each answer (command queued -> answer sent), s (timing
+    """Reply delay of each answer (command queued -> answer complete on the bus), s (timing
     emulation only; the first 500 000)."""
+    late_answers: int = 0
+    """Answers this thread prepared after their frame should already have been complete on
+    the bus (the emulator was descheduled or waited for the GIL)."""
+    max_lag_s: float = 0.0
+    """The longest such lag, s."""
 
 
 class EmulatedSeaDevice:
@@ -491,8 +498,17 @@ class EmulatedSeaDevice:
                 self._drop -= 1
         if timing:
             # the answer is on the bus processing_delay_s after the command was received and
-            # complete one frame time later; this thread's own latency is absorbed into that
-            t_done = max(t_rx + self.processing_delay_s + frame_bits(len(data)) / self.bitrate, time.monotonic())
+            # complete one frame time later: a driver's firmware answers in fixed time.  With
+            # arrival stamps that model time is the stamp even when this thread got the CPU
+            # late (it shares the host's machine; a real driver does not); when it must send
+            # in real time (no stamps) its own latency delays the frame.
+            t_done = t_rx + self.processing_delay_s + frame_bits(len(data)) / self.bitrate
+            lag = time.monotonic() - t_done
+            if lag > 0:
+                self.stats.late_answers += 1
+                self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+                if not self._stamp:
+                    t_done += lag
             self._bus_free_s = t_done
             if not self._stamp:
                 _sleep_until(t_done)
@@ -504,7 +520,7 @@ class EmulatedSeaDevice:
             if timing:
                 delays = self.stats.reply_delays_s
                 if len(delays) < 500_000:
-                    delays.append(max(t_done, time.monotonic()) - t_tx)
+                    delays.append(t_done - t_tx)
         if st is not before:
             self._send_heartbeat(bus)
 

@@ -103,7 +103,11 @@ def bench_can(args: Any) -> dict[str, Any]:
     if getattr(args, "rt", False):
         from server.rt import configure_realtime
 
-        out["rt_warnings"] = configure_realtime(80, None)
+        import os
+
+        # as `sealab control` does: FIFO 80 on the last CPU, before the device thread starts
+        # (it inherits both, so the two share one CPU as in `sealab serve --backend can-emulated`)
+        out["rt_warnings"] = configure_realtime(80, (os.cpu_count() or 1) - 1)
     # count every miss (the figures are the point), never fault on a burst
     can_b = EmulatedCanBackend(tick_rate_hz=rate, bitrate=1_000_000, max_missed=10**9)
     with can_b:
@@ -125,6 +129,8 @@ def bench_can(args: Any) -> dict[str, Any]:
             "device_reply_p99_us": _pct(delays, 99),
             "device_reply_max_us": float(delays.max()) if delays.size else float("nan"),
             "device_watchdog_trips": dev.watchdog_trips,
+            "device_late_answers": dev.late_answers,
+            "device_max_lag_us": dev.max_lag_s * 1e6,
             "can_rw_p50_us": _pct(res["rw"], 50) / 1e3,
             "can_rw_p99_us": _pct(res["rw"], 99) / 1e3,
             "can_compute_p99_us": _pct(res["compute"], 99) / 1e3,

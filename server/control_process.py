@@ -64,6 +64,7 @@ from control_core.scenario import Scenario, _schedule_value, apply_settings, get
 from hardware import Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, create_backend
 from server.cli import json_safe as _json_clean
 from server.layout import ACK_OK, WriterState
+from server.rt import DEFAULT_SPIN_NS
 from server.shm import CommandDecodeError, StateSegment
 
 __all__ = ["Fault", "ControlLoop", "CommandError", "DEFAULT_SHM_NAME", "main", "register"]
@@ -668,7 +669,7 @@ class ControlLoop:
             self.publish_status()
 
     def run(self, *, duration_s: float | None = None, stop: Callable[[], bool] = lambda: False,
-            spin_ns: int = 150_000) -> None:
+            spin_ns: int = DEFAULT_SPIN_NS) -> None:
         """Pace :meth:`tick` on the tick grid until ``stop()`` or ``duration_s``."""
         from server.rt import LoopGc, PeriodicWaiter
 
@@ -781,7 +782,7 @@ def add_control_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the loop to (default: the last)")
     p.add_argument("--no-rt", action="store_true", help="no real-time scheduling or pinning")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    p.add_argument("--spin-us", type=float, default=float(os.environ.get("SEALAB_SPIN_US", 150)),
+    p.add_argument("--spin-us", type=float, default=float(os.environ.get("SEALAB_SPIN_US", DEFAULT_SPIN_NS / 1000)),
                    help="busy-wait this long before each deadline, µs (more: fewer late wake-ups, more CPU)")
 
 

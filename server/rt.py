@@ -1,7 +1,8 @@
 """Timing helpers for a Python real-time loop on Linux.
 
-- :func:`configure_realtime` asks for SCHED_FIFO, a CPU, locked memory and a 1 ns timer
-  slack, and returns what it could not get as warnings (it never raises for permissions).
+- :func:`configure_realtime` asks for SCHED_FIFO, a CPU, locked memory, a 1 ns timer slack
+  and a CPU wake-up latency limit (``/dev/cpu_dma_latency``, as cyclictest does), and returns
+  what it could not get as warnings (it never raises for permissions).
 - :class:`LoopGc` freezes and disables the garbage collector for the loop, with an explicit
   :meth:`LoopGc.collect` the loop calls in idle time.
 - :class:`PeriodicWaiter` waits for the next deadline (sleep, then spin the last stretch)
@@ -17,6 +18,7 @@ import ctypes.util
 import gc
 import os
 import resource
+import struct
 import sys
 import time
 from typing import NamedTuple
@@ -26,14 +28,25 @@ import numpy as np
 __all__ = [
     "LoopGc",
     "PeriodicWaiter",
+    "DEFAULT_SPIN_NS",
     "Tick",
     "configure_realtime",
+    "limit_cpu_latency",
     "measure_waiter",
 ]
 
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
 _PR_SET_TIMERSLACK = 29
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+"""The PM QoS device: while a process holds it open with a value written, idle states with a
+longer exit latency are not entered (the kernel drops the request when the fd closes)."""
+_qos_fd: int | None = None
+DEFAULT_SPIN_NS = 100_000
+"""Busy-wait before each deadline, ns. With idle CPUs kept polling (:func:`limit_cpu_latency`)
+the sleep wakes ≈20 µs late (p50), ≈50 µs at p99: 100 µs of spin hides that at ≈20 % CPU
+at 2 kHz. Measured on this 2-vCPU VM (``sealab bench loop``): 100 µs gave lateness p99 3 µs,
+p99.9 103 µs; 150 µs p99 22, p99.9 95; 0 µs p99 73, p99.9 195."""
 
 
 def _libc() -> ctypes.CDLL | None:
@@ -49,6 +62,7 @@ def configure_realtime(
     *,
     lock_memory: bool = True,
     timer_slack_ns: int | None = 1,
+    cpu_latency_us: int | None = 0,
 ) -> list[str]:
     """Make the calling process as real-time as this machine permits.
 
@@ -58,6 +72,11 @@ def configure_realtime(
         lock_memory: ``mlockall`` the process memory (current and, where the memlock limit is
             unlimited or we are root, future pages; otherwise current pages only).
         timer_slack_ns: timer slack for sleeps, ns (Linux default 50 µs), or None to keep it.
+        cpu_latency_us: longest CPU wake-up (idle-exit) latency allowed while this process
+            lives, µs, or None for no limit. 0 keeps idle CPUs polling instead of halting:
+            on a virtual machine a halted vCPU goes back to the hypervisor and wakes tens of
+            µs later (measured here: Python wake-up p50 39 → 20 µs, missed deadlines ÷3).
+            cyclictest sets the same limit by default, so the comparison stays fair.
 
     Returns:
         Human-readable warnings, one per request that was refused or is unavailable; an
@@ -103,7 +122,36 @@ def configure_realtime(
     if timer_slack_ns is not None and sys.platform.startswith("linux"):
         if libc is None or libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0):
             warnings.append(f"setting timer slack to {timer_slack_ns} ns failed")
+    if cpu_latency_us is not None:
+        w = limit_cpu_latency(cpu_latency_us)
+        if w:
+            warnings.append(w)
     return warnings
+
+
+def limit_cpu_latency(max_us: int = 0) -> str | None:
+    """Hold a PM QoS request: no CPU idle state with an exit latency above ``max_us`` µs.
+
+    The request lives as long as this process (the file stays open; the kernel drops it when
+    the process exits, however it exits). Calling again replaces the value.
+
+    Returns:
+        None when the limit is in force, else a warning (no device, not permitted).
+
+    Raises:
+        ValueError: ``max_us`` negative.
+    """
+    global _qos_fd
+    if max_us < 0:
+        raise ValueError(f"max_us must be >= 0, got {max_us}")
+    try:
+        if _qos_fd is None:
+            _qos_fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY | os.O_CLOEXEC)
+        os.write(_qos_fd, struct.pack("i", int(max_us)))
+    except OSError as exc:
+        return (f"CPU wake-up latency not limited ({CPU_LATENCY_DEVICE}: {exc.strerror}): "
+                "idle CPUs may sleep deeply and wake late; run as root or grant write access")
+    return None
 
 
 def _lock_memory(libc: ctypes.CDLL | None) -> list[str]:
@@ -189,7 +237,7 @@ class PeriodicWaiter:
         ValueError: ``period_ns`` not positive or ``spin_ns`` negative.
     """
 
-    def __init__(self, period_ns: int, *, spin_ns: int = 150_000) -> None:
+    def __init__(self, period_ns: int, *, spin_ns: int = DEFAULT_SPIN_NS) -> None:
         if period_ns <= 0:
             raise ValueError(f"period_ns must be positive, got {period_ns}")
         if spin_ns < 0:
@@ -235,7 +283,7 @@ def measure_waiter(
     duration_s: float = 10.0,
     period_ns: int = 500_000,
     *,
-    spin_ns: int = 150_000,
+    spin_ns: int = DEFAULT_SPIN_NS,
     priority: int | None = None,
     cpu: int | None = None,
 ) -> dict[str, float]:
@@ -276,7 +324,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description="measure PeriodicWaiter lateness")
     ap.add_argument("--duration", type=float, default=10.0, help="s")
     ap.add_argument("--period-us", type=int, default=500)
-    ap.add_argument("--spin-us", type=int, default=150)
+    ap.add_argument("--spin-us", type=int, default=DEFAULT_SPIN_NS // 1000)
     ap.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority")
     ap.add_argument("--cpu", type=int, default=None)
     a = ap.parse_args()

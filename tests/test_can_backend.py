@@ -289,6 +289,28 @@ def test_device_answers_after_the_frame_times_of_the_bitrate() -> None:
             assert min(delays) >= nominal - 5e-6  # slack for the wall/monotonic clock conversion
 
 
+def test_a_late_device_thread_answers_in_model_time_and_a_late_loop_still_gets_it() -> None:
+    """test that when the emulator thread and the loop are both held up past the deadline (the
+    machine stalled), the answer keeps its bus-time stamp and is received, not counted missing;
+    the emulator's lag is counted."""
+    with EmulatedCanBackend(feedback_timeout_s=0.6e-3, watchdog_timeout_s=CALM_WATCHDOG) as b:
+        b.read()
+        for _ in range(5):
+            with b.device._lock:  # the device thread cannot answer while this is held
+                b.write(0.0)
+                time.sleep(0.003)  # and the loop comes 2.4 ms past its deadline
+            b.read()
+        assert b.stats.missed == 0 and b.stats.feedback_ok >= 5
+        assert b.device.stats.late_answers >= 5 and b.device.stats.max_lag_s > 1e-3
+        # a device that does not answer at all is still missing, however late the loop is
+        b.device.drop_feedback(1)
+        b.write(0.0)
+        time.sleep(0.003)
+        with pytest.raises(BackendTimeoutError):
+            b.read()
+        assert b.stats.missed == 1
+
+
 def test_bus_bits_count_every_frame(emulated: EmulatedCanBackend) -> None:
     """test that the bus-load figure counts every frame sent and received with its stuffed length."""
     emulated.read()

@@ -6,6 +6,7 @@ import gc
 import json
 import os
 import shutil
+import struct
 import subprocess
 import sys
 import textwrap
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from server.cyclictest import APT_PACKAGE, parse_histogram, run_cyclictest
-from server.rt import LoopGc, PeriodicWaiter, configure_realtime
+from server.rt import CPU_LATENCY_DEVICE, LoopGc, PeriodicWaiter, configure_realtime, limit_cpu_latency
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -96,6 +97,37 @@ def test_configure_realtime_without_permission_only_warns() -> None:
     )
     assert any("SCHED_FIFO" in w for w in got)
     assert any("mlockall" in w or "memory" in w for w in got)
+    assert any(CPU_LATENCY_DEVICE in w for w in got)  # the idle-state limit is refused, said
+
+
+def _cpu_latency_now() -> int:
+    """The kernel's current CPU latency limit, µs (reading the device gives the aggregate)."""
+    with open(CPU_LATENCY_DEVICE, "rb") as f:
+        return struct.unpack("i", f.read(4))[0]
+
+
+def test_cpu_latency_limit_lives_as_long_as_the_process() -> None:
+    """test that limit_cpu_latency(0) keeps the limit at 0 while its process lives, and that the
+    kernel drops it when the process ends (even killed: nothing to restore by hand)."""
+    if not os.access(CPU_LATENCY_DEVICE, os.R_OK | os.W_OK):
+        pytest.skip(f"{CPU_LATENCY_DEVICE} not accessible here")
+    before = _cpu_latency_now()
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from server.rt import limit_cpu_latency; "
+         "print(limit_cpu_latency(0), flush=True); time.sleep(60)"],
+        env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "None"  # no warning: in force
+        assert _cpu_latency_now() == 0
+    finally:
+        child.kill()
+        child.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while _cpu_latency_now() != before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert _cpu_latency_now() == before
+    with pytest.raises(ValueError):
+        limit_cpu_latency(-1)
 
 
 def test_configure_realtime_rejects_bad_arguments() -> None:
