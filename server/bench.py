@@ -90,13 +90,30 @@ def _reader_process(name: str, stop_after_s: float, rate_hz: float = 100.0) -> N
     from server.shm import StateSegment
 
     seg = StateSegment.attach(name)
-    seq = seg.write_count
+    seq = seg.write_count - 1  # the newest record written; since() returns later ones
     end = time.monotonic() + stop_after_s
     while time.monotonic() < end:
         res = seg.since(seq)
         seq = res.last_seq
         time.sleep(1.0 / rate_hz)
     seg.close()
+
+
+def timing_figures(lateness_ns: Any, compute_ns: Any, period_us: float = 500.0) -> dict[str, Any]:
+    """Loop timing figures from the ring's per-tick ``lateness_ns`` and ``compute_ns``: µs
+    percentiles, and missed deadlines (a tick starting more than half a period late)."""
+    import numpy as np
+
+    lat = np.asarray(lateness_ns, dtype=np.float64) / 1e3
+    comp = np.asarray(compute_ns, dtype=np.float64) / 1e3
+    missed = int(np.sum(lat > period_us / 2))
+    return {
+        "ticks": int(lat.size),
+        "lateness_p50_us": float(np.percentile(lat, 50)), "lateness_p99_us": float(np.percentile(lat, 99)),
+        "lateness_p999_us": float(np.percentile(lat, 99.9)), "lateness_max_us": float(lat.max()),
+        "missed_deadlines": missed, "missed_per_1e5_ticks": missed / lat.size * 1e5,
+        "compute_p50_us": float(np.percentile(comp, 50)), "compute_p99_us": float(np.percentile(comp, 99)),
+    }
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -111,8 +128,10 @@ def bench_loop(args: Any) -> dict[str, Any]:
     Phase 1, ``--seconds`` (default 60): only another process reads the ring at 100 Hz (the
     issue's condition); this process drains the ring once a second to keep every tick's
     lateness and compute time.  Phase 2, 10 s: commands every 100 ms (apply delay in ticks,
-    ``wait_applied`` latency) and reads of the latest 1000 samples from this process.  Then
-    cyclictest for the same time as phase 1 on the same CPU, for the ratio."""
+    ``wait_applied`` latency) and reads of the latest 1000 samples from this process.
+    cyclictest runs on the same CPU for as long as phase 1 in all, half just before the
+    control process starts and half after it ends, so both see the machine over the same
+    stretch of time (this VM's tail varies ~2× from minute to minute)."""
     import multiprocessing as mp
     import subprocess
     import sys
@@ -121,11 +140,20 @@ def bench_loop(args: Any) -> dict[str, Any]:
     import numpy as np
 
     from server.client import LoopClient
-    from server.cyclictest import run_cyclictest
+    from server.cyclictest import combine, run_cyclictest
 
     seconds = float(getattr(args, "seconds", 60.0))
     name = f"sealab-bench-{uuid.uuid4().hex[:8]}"
     cpu = (os.cpu_count() or 1) - 1
+    ct_runs: list[dict[str, Any]] = []
+
+    def cyclictest_half() -> str:
+        ct, why = run_cyclictest(seconds / 2, interval_us=500, threshold_us=250, priority=80, cpu=cpu)
+        if ct is not None:
+            ct_runs.append(ct)
+        return why
+
+    reason = cyclictest_half()
     proc = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", name, "--cpu", str(cpu),
                              "--duration", str(seconds + 60)], stderr=subprocess.PIPE, text=True)
     out: dict[str, Any] = {}
@@ -137,13 +165,13 @@ def bench_loop(args: Any) -> dict[str, Any]:
         time.sleep(1.0)  # let the reader attach
         seg = client.seg
         # -- phase 1: lateness while another process reads at 100 Hz --------------------------
-        seq = seg.write_count
+        seq = seg.write_count - 1  # the newest record written; since() returns later ones
         lat, comp = [], []
         cpu0, t0 = _proc_cpu_s(proc.pid), time.monotonic()
         while time.monotonic() - t0 < seconds:
             time.sleep(1.0)
             res = seg.since(seq)
-            seq = res.last_seq + 1 if res.records.size else seq
+            seq = res.last_seq
             if res.records.size:
                 lat.append(res.records["lateness_ns"].copy())
                 comp.append(res.records["compute_ns"].copy())
@@ -168,17 +196,9 @@ def bench_loop(args: Any) -> dict[str, Any]:
             read_ms.append((time.perf_counter() - t_r) * 1e3)
             time.sleep(0.1)
         reader.join(timeout=20)
-        lat_a = np.concatenate(lat) / 1e3
-        comp_a = np.concatenate(comp) / 1e3
-        period_us = 1e6 / seg.tick_rate_hz
-        ticks = lat_a.size
-        missed = int(np.sum(lat_a > period_us / 2))
+        out["seconds"] = wall
+        out.update(timing_figures(np.concatenate(lat), np.concatenate(comp), 1e6 / seg.tick_rate_hz))
         out.update({
-            "seconds": wall, "ticks": ticks,
-            "lateness_p50_us": float(np.percentile(lat_a, 50)), "lateness_p99_us": float(np.percentile(lat_a, 99)),
-            "lateness_p999_us": float(np.percentile(lat_a, 99.9)), "lateness_max_us": float(lat_a.max()),
-            "missed_deadlines": missed, "missed_per_1e5_ticks": missed / ticks * 1e5,
-            "compute_p50_us": float(np.percentile(comp_a, 50)), "compute_p99_us": float(np.percentile(comp_a, 99)),
             "loop_cpu_percent": 100 * cpu_s / wall,
             "command_applied_ticks_p99": float(np.percentile(cmd_ticks, 99)) if cmd_ticks else math.nan,
             "wait_applied_ms_p99": float(np.percentile(wait_ms, 99)) if wait_ms else math.nan,
@@ -192,10 +212,12 @@ def bench_loop(args: Any) -> dict[str, Any]:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    ct, reason = run_cyclictest(seconds, interval_us=500, threshold_us=250, priority=80, cpu=cpu)
-    if ct is None:
+    if not reason:
+        reason = cyclictest_half()
+    if reason:
         out["cyclictest"] = f"not run: {reason}"
     else:
+        ct = combine(ct_runs)
         out.update({"cyclictest_p50_us": ct["p50_us"], "cyclictest_p99_us": ct["p99_us"],
                     "cyclictest_p999_us": ct["p999_us"], "cyclictest_max_us": ct["max_us"],
                     "cyclictest_missed": ct["above_threshold"],

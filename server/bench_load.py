@@ -8,6 +8,8 @@ streams at 30 frames/s and sends ``--rps`` REST requests per second (status, sta
 parameter patches), then prints: the loop's lateness / missed deadlines / compute time over
 the run (every tick, read from the ring), recording drops, server and control-process CPU,
 and their memory at the start and end (with the slope) — flat memory is the soak criterion.
+The clients run in this process on the CPUs the loop does not use (they stand in for other
+machines); the server keeps off the loop's CPU by itself.
 """
 
 from __future__ import annotations
@@ -92,6 +94,8 @@ def bench_load(args: Any) -> dict[str, Any]:
     import httpx
 
     from server.bench import _proc_cpu_s as _cpu_s
+    from server.bench import timing_figures
+    from server.rt import default_loop_cpu, keep_off_cpus
     from server.shm import StateSegment
 
     seconds = float(getattr(args, "seconds", 60.0))
@@ -103,6 +107,8 @@ def bench_load(args: Any) -> dict[str, Any]:
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--shm", shm,
                              "--no-viser", "--recordings", rec_dir], stderr=subprocess.DEVNULL)
     out: dict[str, Any] = {"seconds": seconds, "clients": clients, "rps_target": rps}
+    # the clients stand in for other machines: keep their CPU work off the loop's CPU
+    out["clients_on_cpus"] = keep_off_cpus({default_loop_cpu()})
     try:
         api = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
         for _ in range(300):
@@ -125,13 +131,13 @@ def bench_load(args: Any) -> dict[str, Any]:
         t0 = time.monotonic()
         th_ws.start()
         th_rest.start()
-        seq = seg.write_count
+        seq = seg.write_count - 1  # the newest record written; since() returns later ones
         lat, comp = [], []
         next_mem = t0 + 5
         while time.monotonic() - t0 < seconds:
             time.sleep(0.5)
             res = seg.since(seq)
-            seq = res.last_seq + 1 if res.records.size else seq
+            seq = res.last_seq
             if res.records.size:
                 lat.append(res.records["lateness_ns"].copy())
                 comp.append(res.records["compute_ns"].copy())
@@ -144,14 +150,8 @@ def bench_load(args: Any) -> dict[str, Any]:
         th_ws.join(timeout=10)
         th_rest.join(timeout=10)
         stop = api.post("/api/recordings/stop").json()
-        lat_us = np.concatenate(lat) / 1e3
-        comp_us = np.concatenate(comp) / 1e3
+        out.update(timing_figures(np.concatenate(lat), np.concatenate(comp), 1e6 / seg.tick_rate_hz))
         out.update({
-            "ticks": int(lat_us.size),
-            "lateness_p99_us": float(np.percentile(lat_us, 99)), "lateness_p999_us": float(np.percentile(lat_us, 99.9)),
-            "lateness_max_us": float(lat_us.max()), "missed_deadlines": int(np.sum(lat_us > 250)),
-            "missed_per_1e5_ticks": float(np.sum(lat_us > 250) / lat_us.size * 1e5),
-            "compute_p99_us": float(np.percentile(comp_us, 99)),
             "recording_samples": stop.get("samples"), "recording_drops": stop.get("drops"),
             "stream_frames_per_client_per_s": float(np.mean(counts) / wall) if clients else 0.0,
             "server_cpu_percent": cpu["server"], "loop_cpu_percent": cpu["loop"],

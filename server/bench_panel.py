@@ -18,8 +18,11 @@ at least 5 s each) starts a real ``sealab serve`` (fig4b preset running) and mea
 3. **server CPU** with two browser clients (the full panel, 6 plots, 3D view hidden): user +
    system time of the ``sealab serve`` process (``/proc/<pid>/stat``; the control process is
    a separate process and not counted) over the phase, in % of one core; plus the same with
-   no client for reference.
+   no client for reference; and the control loop's lateness, missed deadlines and compute
+   time over every tick of the two-client phase (``loop_2_clients_*``).
 
+The browsers (and this process) run on the CPUs the control loop does not use, as the
+users' computers would; the server pins itself the same way (``sealab serve``).
 The 3D view is hidden in phases 2 and 3: headless chromium renders viser with software
 WebGL on the panel's main thread, which measures this machine's CPU, not the panel.
 
@@ -178,8 +181,11 @@ def browser_figures(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any
     }
 
 
-def server_cpu(h: Any, srv: Any, seconds: float) -> dict[str, Any]:
-    """Phase 3: server CPU with no client, then with two browser clients (full panel)."""
+def server_cpu(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any]:
+    """Phase 3: server CPU with no client, then with two browser clients (full panel), and the
+    control loop's timing while they stream (every tick of the phase, from the ring)."""
+    from server.bench import timing_figures
+
     idle_s = max(2.0, seconds / 3)
     c0 = h.proc_cpu_s(srv.pid)
     t0 = time.monotonic()
@@ -194,11 +200,20 @@ def server_cpu(h: Any, srv: Any, seconds: float) -> dict[str, Any]:
             _wait_filled(p)
         c0 = h.proc_cpu_s(srv.pid)
         t0 = time.monotonic()
-        time.sleep(seconds)
+        seq0 = seg.write_count - 1
+        recs = []
+        while time.monotonic() - t0 < seconds:  # drain every second: the ring holds 32 s
+            time.sleep(min(1.0, max(0.0, seconds - (time.monotonic() - t0))))
+            res = seg.since(seq0)
+            seq0 = res.last_seq
+            if res.records.size:
+                recs.append(res.records[["lateness_ns", "compute_ns"]].copy())
         busy_pct = 100.0 * (h.proc_cpu_s(srv.pid) - c0) / (time.monotonic() - t0)
         fps = [p.evaluate("window.__sealab.summary().redraw_fps") for p in pages]
+    r = np.concatenate(recs)
+    loop = timing_figures(r["lateness_ns"], r["compute_ns"], 1e6 / seg.tick_rate_hz)
     return {"server_cpu_idle_pct": idle_pct, "server_cpu_2_clients_pct": busy_pct,
-            "two_clients_redraw_fps": fps}
+            "two_clients_redraw_fps": fps, **{f"loop_2_clients_{k}": v for k, v in loop.items()}}
 
 
 def bench_panel(args: Any) -> dict[str, Any]:
@@ -213,12 +228,17 @@ def bench_panel(args: Any) -> dict[str, Any]:
     phase = max(5.0, seconds / 3)
     out: dict[str, Any] = {"phase_s": phase}
     with h.sealab_server() as srv:
+        # the browsers stand in for the users' computers: keep their rendering (software
+        # WebGL/canvas here) off the loop's CPU; what they ask of the server is unchanged
+        from server.rt import default_loop_cpu, keep_off_cpus
+
+        out["browsers_on_cpus"] = keep_off_cpus({default_loop_cpu()})
         srv.post("/api/presets/fig4b")
         seg = StateSegment.attach(srv.shm)
         try:
             out.update(ws_latency(srv.url, seg, phase))
             out.update(browser_figures(h, srv, seg, phase))
-            out.update(server_cpu(h, srv, phase))
+            out.update(server_cpu(h, srv, seg, phase))
         finally:
             seg.close()
     out["target_latency_p95_le_50ms"] = out["sample_to_browser_p95_ms"] <= TARGET_LATENCY_P95_MS

@@ -740,7 +740,7 @@ def build_backend(name: str, tick_rate_hz: float, options: dict[str, Any] | None
 
 def run_process(args: argparse.Namespace) -> int:
     """``sealab control``: create the segment, open the backend, run until SIGTERM/SIGINT."""
-    from server.rt import configure_realtime
+    from server.rt import configure_realtime, default_loop_cpu
 
     rate = float(args.rate)
     stop_flag = {"stop": False}
@@ -757,7 +757,7 @@ def run_process(args: argparse.Namespace) -> int:
         # real-time first: threads a backend starts (e.g. the emulated CAN device) inherit the
         # loop's policy and CPU, so they hand the GIL back and forth on one CPU with it
         if not args.no_rt:
-            cpu = args.cpu if args.cpu is not None else (os.cpu_count() or 1) - 1
+            cpu = args.cpu if args.cpu is not None else default_loop_cpu()
             for w in configure_realtime(args.rt_priority, cpu):
                 print(f"sealab control: warning: {w}", file=sys.stderr)
         loop = ControlLoop(backend, seg, tick_rate_hz=rate)  # run() opens the backend

@@ -14,7 +14,7 @@ import shutil
 import subprocess
 from typing import Any
 
-__all__ = ["APT_PACKAGE", "parse_histogram", "run_cyclictest"]
+__all__ = ["APT_PACKAGE", "combine", "parse_histogram", "run_cyclictest"]
 
 APT_PACKAGE = "rt-tests"
 """Debian/Ubuntu package that provides ``/usr/bin/cyclictest``."""
@@ -35,8 +35,8 @@ def parse_histogram(text: str, *, threshold_us: float = 100.0) -> dict[str, Any]
     Returns:
         dict with ``samples``, ``threads``, ``min_us``, ``avg_us``, ``p50_us``, ``p99_us``,
         ``p999_us``, ``max_us``, ``overflows``, ``threshold_us``, ``above_threshold``
-        (samples with latency > ``threshold_us``), ``histogram_us`` (bins) and
-        ``percentile_in_overflow``.
+        (samples with latency > ``threshold_us``), ``histogram_us`` (number of bins),
+        ``percentile_in_overflow`` and ``bins`` ({µs: count}, for :func:`combine`).
 
     Raises:
         ValueError: the text holds no histogram or no summary (not cyclictest -h output).
@@ -58,7 +58,6 @@ def parse_histogram(text: str, *, threshold_us: float = 100.0) -> dict[str, Any]
             summary[m.group(1)] = [int(v) for v in m.group(2).split()]
     if not bins or "Max Latencies" not in summary:
         raise ValueError("no cyclictest histogram and summary found in the text")
-    n_bins = max(bins) + 1
     overflows = sum(summary.get("Histogram Overflows", [0]))
     in_bins = sum(bins.values())
     samples = in_bins + overflows
@@ -72,7 +71,45 @@ def parse_histogram(text: str, *, threshold_us: float = 100.0) -> dict[str, Any]
         avg_us = sum(a * t for a, t in zip(avgs, totals)) / sum(totals)
     else:
         avg_us = float(sum(b * c for b, c in bins.items())) / max(in_bins, 1)
+    out = _stats(bins, overflows, threshold_us=threshold_us, min_us=min_us, max_us=max_us, avg_us=float(avg_us))
+    out["threads"] = threads
+    return out
 
+
+def combine(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """One set of statistics from several :func:`parse_histogram`/:func:`run_cyclictest`
+    results (e.g. runs before and after a measurement): bins and overflows summed, the
+    percentiles recomputed over all samples.
+
+    Raises:
+        ValueError: no results, or results with different thresholds.
+    """
+    if not results:
+        raise ValueError("nothing to combine")
+    thresholds = {r["threshold_us"] for r in results}
+    if len(thresholds) != 1:
+        raise ValueError(f"results differ in threshold_us: {sorted(thresholds)}")
+    bins: dict[int, int] = {}
+    for r in results:
+        for b, c in r["bins"].items():
+            bins[b] = bins.get(b, 0) + c
+    n = sum(r["samples"] for r in results)
+    out = _stats(bins, sum(r["overflows"] for r in results), threshold_us=thresholds.pop(),
+                 min_us=min(r["min_us"] for r in results), max_us=max(r["max_us"] for r in results),
+                 avg_us=sum(r["avg_us"] * r["samples"] for r in results) / n)
+    out["threads"] = max(r["threads"] for r in results)
+    for key in ("interval_us",):
+        if all(key in r for r in results):
+            out[key] = results[0][key]
+    if all("duration_s" in r for r in results):
+        out["duration_s"] = sum(r["duration_s"] for r in results)
+    return out
+
+
+def _stats(bins: dict[int, int], overflows: int, *, threshold_us: float, min_us: float, max_us: float,
+           avg_us: float) -> dict[str, Any]:
+    n_bins = max(bins) + 1
+    samples = sum(bins.values()) + overflows
     in_overflow = False
 
     def percentile(p: float) -> float:
@@ -91,7 +128,6 @@ def parse_histogram(text: str, *, threshold_us: float = 100.0) -> dict[str, Any]
         above += overflows
     return {
         "samples": samples,
-        "threads": threads,
         "min_us": min_us,
         "avg_us": float(avg_us),
         "p50_us": percentile(50.0),
@@ -103,6 +139,7 @@ def parse_histogram(text: str, *, threshold_us: float = 100.0) -> dict[str, Any]
         "above_threshold": above,
         "histogram_us": n_bins,
         "percentile_in_overflow": in_overflow,
+        "bins": dict(bins),
     }
 
 

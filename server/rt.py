@@ -31,6 +31,8 @@ __all__ = [
     "DEFAULT_SPIN_NS",
     "Tick",
     "configure_realtime",
+    "default_loop_cpu",
+    "keep_off_cpus",
     "limit_cpu_latency",
     "measure_waiter",
 ]
@@ -83,8 +85,8 @@ def configure_realtime(
         empty list means everything was applied.
 
     Raises:
-        ValueError: ``priority`` outside the SCHED_FIFO range or ``cpu`` not in this
-            process's allowed CPU set (argument errors, not permission errors).
+        ValueError: ``priority`` outside the SCHED_FIFO range or ``cpu`` not a CPU of this
+            machine (argument errors, not permission errors).
     """
     warnings: list[str] = []
     if priority is not None:
@@ -109,13 +111,13 @@ def configure_realtime(
         if not hasattr(os, "sched_setaffinity"):
             warnings.append("CPU affinity unavailable on this platform")
         else:
-            allowed = os.sched_getaffinity(0)
-            if cpu not in allowed:
-                raise ValueError(f"cpu {cpu} not in allowed CPUs {sorted(allowed)}")
-            try:
+            n = os.cpu_count() or 1
+            if not 0 <= cpu < n:
+                raise ValueError(f"cpu {cpu} does not exist (CPUs 0..{n - 1})")
+            try:  # the mask may be wider than the one inherited from the parent
                 os.sched_setaffinity(0, {cpu})
             except OSError as exc:
-                warnings.append(f"pinning to CPU {cpu} failed: {exc}")
+                warnings.append(f"pinning to CPU {cpu} failed (outside this process's cpuset?): {exc}")
     libc = _libc()
     if lock_memory:
         warnings.extend(_lock_memory(libc))
@@ -152,6 +154,40 @@ def limit_cpu_latency(max_us: int = 0) -> str | None:
         return (f"CPU wake-up latency not limited ({CPU_LATENCY_DEVICE}: {exc.strerror}): "
                 "idle CPUs may sleep deeply and wake late; run as root or grant write access")
     return None
+
+
+def default_loop_cpu() -> int:
+    """The CPU the control loop takes unless told otherwise: the last one."""
+    return (os.cpu_count() or 1) - 1
+
+
+def keep_off_cpus(cpus: set[int]) -> list[int] | None:
+    """Move this process — every thread it has (Linux applies affinity per thread; library
+    pools such as OpenBLAS's start at import) and the threads and processes it starts
+    afterwards — off ``cpus`` (the control loop's), onto the other CPUs it may use.
+
+    Returns the CPUs now used, or None when nothing changed (no other CPU is allowed, or
+    affinity is unavailable).
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    others = os.sched_getaffinity(0) - set(cpus)
+    if not others or not cpus:
+        return None
+    try:
+        os.sched_setaffinity(0, others)
+    except OSError:
+        return None
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = []
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, others)
+        except OSError:  # ended meanwhile
+            pass
+    return sorted(others)
 
 
 def _lock_memory(libc: ctypes.CDLL | None) -> list[str]:

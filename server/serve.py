@@ -80,6 +80,28 @@ def _server_class():
     return Server
 
 
+def _keep_off_the_loop_cpu(shm: str, reattached: bool) -> None:
+    """Run this server, its threads (viser, stream) and the recorder it starts on the CPUs
+    the control loop does not use: the loop's CPU stays quiet and its cache warm (measured
+    with 20 clients + 200 req/s: compute p99 160 → see README).  Before any thread starts."""
+    from server.rt import default_loop_cpu, keep_off_cpus
+    from server.shm import StateSegment
+
+    loop_cpus = {default_loop_cpu()}
+    if reattached:  # the running loop may have been pinned elsewhere (--cpu)
+        try:
+            seg = StateSegment.attach(shm)
+            try:
+                cpus = os.sched_getaffinity(seg.writer_pid)
+            finally:
+                seg.close()
+            if len(cpus) == 1:
+                loop_cpus = cpus
+        except Exception:  # noqa: BLE001 - gone meanwhile or not ours: keep the default
+            pass
+    keep_off_cpus(loop_cpus)
+
+
 def serve(args: argparse.Namespace) -> int:
     from server.app import Hub, create_app
     from server.shm import SegmentNotFound, StateSegment
@@ -101,6 +123,7 @@ def serve(args: argparse.Namespace) -> int:
             print(f"sealab serve: reattaching to the running control process on {args.shm!r}", file=sys.stderr)
         else:
             proc = start_control_process(args.shm, args.backend, backend_options(args), rate_hz=args.rate)
+        _keep_off_the_loop_cpu(args.shm, running)
         hub = Hub(args.shm, backend=args.backend)
         viser_port = None
         if not args.no_viser:

@@ -136,3 +136,31 @@ def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_
         from .serve_helpers import kill_control_processes
 
         kill_control_processes(shm)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            out += [int(c) for c in f.read().split()]
+    return out
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs a CPU besides the loop's")
+def test_server_threads_and_recorder_keep_off_the_loop_cpu(tmp_path):
+    """test that the control process is alone on its CPU: the server's threads and the recorder
+    process it starts run on the other CPUs."""
+    with serve(recordings=str(tmp_path)) as (proc, api, shm, port):
+        assert api.post("/api/recordings/start", json={"name": "cpu"}).status_code == 200
+        loop_cpus = os.sched_getaffinity(_control_pid(shm))
+        assert len(loop_cpus) == 1
+        server_tasks = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        assert len(server_tasks) > 1  # uvicorn, viser, stream threads
+        for tid in server_tasks:
+            assert not os.sched_getaffinity(tid) & loop_cpus, f"server thread {tid} may run on the loop's CPU"
+        recorder = [c for c in _children(proc.pid) if c != _control_pid(shm)]
+        assert recorder, "the recorder process was not found"
+        for pid in recorder:
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                assert not os.sched_getaffinity(int(tid)) & loop_cpus
+        assert api.post("/api/recordings/stop").status_code == 200

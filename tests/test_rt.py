@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from server.cyclictest import APT_PACKAGE, parse_histogram, run_cyclictest
+from server.cyclictest import APT_PACKAGE, combine, parse_histogram, run_cyclictest
 from server.rt import CPU_LATENCY_DEVICE, LoopGc, PeriodicWaiter, configure_realtime, limit_cpu_latency
 
 REPO = Path(__file__).resolve().parents[1]
@@ -209,6 +209,25 @@ def test_parse_histogram_percentiles() -> None:
     above = (27 + 25) + (13 + 12) + (6 + 5) + (9 + 7)
     assert s["above_threshold"] == above + 42
     assert s["histogram_us"] == 30
+
+
+def test_combine_sums_runs_and_recomputes_percentiles() -> None:
+    """test that combining runs (cyclictest before and after a measurement) sums the samples
+    and recomputes percentiles over all of them."""
+    a = parse_histogram(CYCLICTEST_OUTPUT, threshold_us=25)
+    low = parse_histogram("# Histogram\n000010 000900\n# Total: 000000900\n# Min Latencies: 00010\n"
+                          "# Avg Latencies: 00010\n# Max Latencies: 00010\n# Histogram Overflows: 00000\n",
+                          threshold_us=25)
+    both = combine([a, low])
+    assert both["samples"] == a["samples"] + 900
+    assert both["above_threshold"] == a["above_threshold"]
+    assert both["min_us"] == 10 and both["max_us"] == 429
+    assert both["p50_us"] == 10.0  # 900 of 1700 samples sit at 10 µs
+    assert combine([a, a])["p50_us"] == a["p50_us"]
+    with pytest.raises(ValueError):
+        combine([a, parse_histogram(CYCLICTEST_OUTPUT, threshold_us=100)])
+    with pytest.raises(ValueError):
+        combine([])
 
 
 def test_parse_histogram_rejects_other_text() -> None:
