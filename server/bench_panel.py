@@ -73,7 +73,16 @@ def _pct(a: np.ndarray, q: float) -> float:
 
 def _t_ns_of(seg: Any, seqs: np.ndarray) -> np.ndarray:
     """CLOCK_MONOTONIC wake-up time of the records ``seqs`` (NaN where no longer in the ring)."""
-    win = seg.window(seg.capacity - 1)
+    from server.shm import RingOverrun
+
+    for _ in range(5):  # a window of 7/8 of the ring: the writer must not lap the copy
+        try:
+            win = seg.window(seg.capacity * 7 // 8)
+            break
+        except RingOverrun:
+            continue
+    else:
+        raise RuntimeError("could not copy the ring without the writer lapping it")
     idx = np.searchsorted(win["seq"], seqs)
     idx = np.clip(idx, 0, len(win) - 1)
     ok = win["seq"][idx] == seqs

@@ -82,8 +82,9 @@ def _server_class():
 
 def _keep_off_the_loop_cpu(shm: str, reattached: bool) -> None:
     """Run this server, its threads (viser, stream) and the recorder it starts on the CPUs
-    the control loop does not use: the loop's CPU stays quiet and its cache warm (measured
-    with 20 clients + 200 req/s: compute p99 160 → see README).  Before any thread starts."""
+    the control loop does not use: the loop's CPU stays quiet and its cache warm (with 20
+    clients + 200 req/s the loop's compute p99 went from 160 to 139 µs once the server and
+    the benchmark's clients moved off).  Every thread of this process is moved, and what it starts later inherits."""
     from server.rt import default_loop_cpu, keep_off_cpus
     from server.shm import StateSegment
 
