@@ -568,12 +568,13 @@ class EmulatedCanBackend(CanBackend):
 
     def _wait_more_ns(self, wait_end_ns: int) -> int | None:
         """A wait that woke far past its end (the machine stalled during it) waits once more,
-        by the same grace, for the device thread to run."""
+        a whole period, for the device thread to run (after a stall of tens of ms it may
+        need more than the usual ≈ 50 µs: measured here, a 70 ms stall then a miss at T/2)."""
         now = time.monotonic_ns()
         if self._extended or now - wait_end_ns < self._late_grace_ns // 2:
             return None
         self._extended = True
-        return now + self._late_grace_ns
+        return now + 2 * self._late_grace_ns
 
     def _open(self) -> None:
         self._clock_offset_s = time.time() - time.monotonic()

@@ -1,6 +1,7 @@
 """``bench can``: the CAN path at 2 kHz over the emulated bus (1 Mbit/s), against the simulator.
 
-Runs the real-time loop shape of the control process (sleep-then-spin waiter, gc frozen,
+Runs the real-time loop shape of the control process (sleep-then-spin waiter, gc frozen, its
+GIL switch interval,
 ``read → ControlStack.step → write``, fig4b's controller and reference) for ``args.seconds``
 on :class:`~hardware.can_backend.EmulatedCanBackend`, then the same loop on
 :class:`~hardware.sim.SimBackend`, and reports:
@@ -42,6 +43,7 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
     from control_core.controllers import ControlStack
     from control_core.scenario import get_preset
     from hardware.errors import BackendIOError, BackendTimeoutError
+    from server.control_process import LOOP_SWITCH_INTERVAL_S
     from server.rt import LoopGc, PeriodicWaiter
 
     scn = get_preset(preset)
@@ -60,6 +62,8 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
     T = 1.0 / tick_rate_hz
     tau = 0.0
     waiter = PeriodicWaiter(period_ns)
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(LOOP_SWITCH_INTERVAL_S)  # as the control process runs
     with LoopGc() as gcc:
         waiter.start()
         for i in range(n):
@@ -87,6 +91,7 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
             lateness[i] = tk.lateness_ns
             if i % 2000 == 1999:
                 gcc.collect(0)
+    sys.setswitchinterval(old_interval)
     return {"rw": rw, "compute": compute, "lateness": lateness, "missed_feedback": missed, "overruns": overruns,
             "faults": faults}
 

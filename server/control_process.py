@@ -65,6 +65,11 @@ from hardware import Backend, BackendError, BackendIOError, BackendState, Backen
 from server.cli import json_safe as _json_clean
 from server.layout import ACK_OK, WriterState
 from server.rt import DEFAULT_SPIN_NS
+
+LOOP_SWITCH_INTERVAL_S = 50e-6
+"""The interpreter's GIL switch interval while the loop runs, s (default 5 ms): a thread of
+the process that holds the GIL when the loop wakes (command worker, emulated CAN device)
+gives it back within this time."""
 from server.shm import CommandDecodeError, StateSegment
 
 __all__ = ["Fault", "ControlLoop", "CommandError", "DEFAULT_SHM_NAME", "main", "register"]
@@ -679,7 +684,7 @@ class ControlLoop:
         gc_every = int(self.tick_rate_hz)  # collect young garbage once a second, in idle time
         # the command worker must give the GIL back quickly when the loop wakes up
         old_interval = sys.getswitchinterval()
-        sys.setswitchinterval(50e-6)
+        sys.setswitchinterval(LOOP_SWITCH_INTERVAL_S)
         self.start_worker()
         try:
             with LoopGc() as gcc:
