@@ -526,6 +526,9 @@ class EmulatedCanBackend(CanBackend):
     """
 
     name = "can-emulated"
+    STALL_WAIT_MAX_S = 0.020
+    """Longest a read waits for the emulated device across stalls of the machine, s (the
+    fault threshold's 40 ticks at 2 kHz; well inside the device's 50 ms watchdog)."""
 
     def __init__(self, *, interface: str = "virtual", channel: str | int | None = None,
                  bitrate: int | None = DEFAULT_BITRATE, node_id: int = 1, tick_rate_hz: float = 2000.0,
@@ -543,7 +546,8 @@ class EmulatedCanBackend(CanBackend):
         """The emulated device: simulator controls and device state."""
         self._clock_offset_s = time.time() - time.monotonic()
         self._late_grace_ns = int(0.5e9 / tick_rate_hz)
-        self._extended = False
+        self._read_start_ns = 0
+        self._stall_wait_max_ns = int(self.STALL_WAIT_MAX_S * 1e9)
         super().__init__(interface=interface, channel=self.device.channel, bitrate=bitrate, node_id=node_id,
                          tick_rate_hz=tick_rate_hz, sensors=sensors, **kwargs, **bus_kwargs)
 
@@ -563,17 +567,20 @@ class EmulatedCanBackend(CanBackend):
         the deadline (the machine stalled both), give the device up to half a period to
         catch up.  The frame still counts as missing unless its arrival stamp (the model's
         bus time) is within the deadline."""
-        self._extended = False
-        return max(deadline_ns, time.monotonic_ns() + self._late_grace_ns)
+        now = time.monotonic_ns()
+        self._read_start_ns = now
+        return max(deadline_ns, now + self._late_grace_ns)
 
     def _wait_more_ns(self, wait_end_ns: int) -> int | None:
-        """A wait that woke far past its end (the machine stalled during it) waits once more,
-        a whole period, for the device thread to run (after a stall of tens of ms it may
-        need more than the usual ≈ 50 µs: measured here, a 70 ms stall then a miss at T/2)."""
+        """A wait that woke far past its end — the machine stalled during it, so the device
+        thread could not run either — waits a whole period more, again after each such
+        stall, for at most ``STALL_WAIT_MAX_S`` per read.  A wait that ends on time with
+        nothing received is final: the device did not answer while the machine ran."""
         now = time.monotonic_ns()
-        if self._extended or now - wait_end_ns < self._late_grace_ns // 2:
+        if now - wait_end_ns < self._late_grace_ns // 2:
             return None
-        self._extended = True
+        if now - self._read_start_ns > self._stall_wait_max_ns:
+            return None
         return now + 2 * self._late_grace_ns
 
     def _open(self) -> None:

@@ -311,6 +311,21 @@ def test_a_late_device_thread_answers_in_model_time_and_a_late_loop_still_gets_i
         assert b.stats.missed == 1
 
 
+def test_a_wait_overrun_by_a_stall_waits_again_but_not_forever() -> None:
+    """test the emulated backend's rule for waits the machine stalled: a wait that woke far past
+    its end waits another period (again after each stall, up to STALL_WAIT_MAX_S per read);
+    one that ended on time is final."""
+    b = EmulatedCanBackend(tick_rate_hz=2000.0)  # not opened: the rule alone
+    now = time.monotonic_ns()
+    b._wait_end_ns(now - 10_000_000)  # a read starting now, its deadline long past
+    assert b._wait_more_ns(time.monotonic_ns()) is None  # woke on time, nothing came: missing
+    more = b._wait_more_ns(time.monotonic_ns() - 3_000_000)  # woke 3 ms late: a stall
+    assert more is not None and more - time.monotonic_ns() > 400_000  # ≈ one period more
+    assert b._wait_more_ns(time.monotonic_ns() - 3_000_000) is not None  # and again after another
+    b._read_start_ns -= int(EmulatedCanBackend.STALL_WAIT_MAX_S * 1e9) + 1
+    assert b._wait_more_ns(time.monotonic_ns() - 3_000_000) is None  # but not past the cap
+
+
 def test_bus_bits_count_every_frame(emulated: EmulatedCanBackend) -> None:
     """test that the bus-load figure counts every frame sent and received with its stuffed length."""
     emulated.read()
