@@ -748,6 +748,7 @@ def run_process(args: argparse.Namespace) -> int:
     from server.rt import configure_realtime, default_loop_cpu
 
     rate = float(args.rate)
+    cpu_latency_us = _cpu_latency(args.cpu_latency_us)  # bad input: refused before anything starts
     stop_flag = {"stop": False}
 
     def _stop(signum, frame):  # noqa: ARG001
@@ -763,7 +764,7 @@ def run_process(args: argparse.Namespace) -> int:
         # loop's policy and CPU, so they hand the GIL back and forth on one CPU with it
         if not args.no_rt:
             cpu = args.cpu if args.cpu is not None else default_loop_cpu()
-            for w in configure_realtime(args.rt_priority, cpu):
+            for w in configure_realtime(args.rt_priority, cpu, cpu_latency_us=cpu_latency_us):
                 print(f"sealab control: warning: {w}", file=sys.stderr)
         loop = ControlLoop(backend, seg, tick_rate_hz=rate)  # run() opens the backend
         print(f"sealab control: {args.backend} backend at {rate:g} Hz, shared memory {args.shm!r}, pid {os.getpid()}",
@@ -778,6 +779,19 @@ def run_process(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cpu_latency(value: str) -> int | None:
+    """``--cpu-latency-us``: an integer ≥ 0, or 'off' (None: no limit)."""
+    if str(value).strip().lower() == "off":
+        return None
+    try:
+        v = int(value)
+    except ValueError:
+        raise SystemExit(f"sealab control: --cpu-latency-us must be an integer >= 0 or 'off', got {value!r}") from None
+    if v < 0:
+        raise SystemExit(f"sealab control: --cpu-latency-us must be >= 0 or 'off', got {v}")
+    return v
+
+
 def add_control_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="sim", help="backend name: sim, can, can-emulated")
     p.add_argument("--backend-options", default="", help="JSON object of backend options")
@@ -787,6 +801,9 @@ def add_control_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the loop to (default: the last)")
     p.add_argument("--no-rt", action="store_true", help="no real-time scheduling or pinning")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.add_argument("--cpu-latency-us", default=os.environ.get("SEALAB_CPU_LATENCY_US", "0"),
+                   help="longest CPU idle-exit latency while the loop runs, µs (0: idle CPUs poll, "
+                        "the best timing, more power; 'off': no limit)")
     p.add_argument("--spin-us", type=float, default=float(os.environ.get("SEALAB_SPIN_US", DEFAULT_SPIN_NS / 1000)),
                    help="busy-wait this long before each deadline, µs (more: fewer late wake-ups, more CPU)")
 

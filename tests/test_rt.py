@@ -258,3 +258,14 @@ def test_run_cyclictest_real() -> None:
     assert result["samples"] == 1000
     assert result["min_us"] <= result["p50_us"] <= result["p99_us"] <= result["max_us"]
     assert result["interval_us"] == 500
+
+
+def test_control_process_cpu_latency_option() -> None:
+    """test that --cpu-latency-us takes an integer or 'off' and refuses anything else."""
+    from server.control_process import _cpu_latency
+
+    assert _cpu_latency("0") == 0 and _cpu_latency("50") == 50
+    assert _cpu_latency("off") is None and _cpu_latency(" OFF ") is None
+    for bad in ("-1", "fast", "1.5"):
+        with pytest.raises(SystemExit):
+            _cpu_latency(bad)
