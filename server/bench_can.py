@@ -20,6 +20,7 @@ Usage: ``bench_can(args)`` with ``args.seconds`` (default 60) and ``args.json``;
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -64,7 +65,8 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
     waiter = PeriodicWaiter(period_ns)
     old_interval = sys.getswitchinterval()
     sys.setswitchinterval(LOOP_SWITCH_INTERVAL_S)  # as the control process runs
-    with LoopGc() as gcc:
+    with LoopGc() as gcc, contextlib.ExitStack() as restore:
+        restore.callback(sys.setswitchinterval, old_interval)
         waiter.start()
         for i in range(n):
             tk = waiter.wait()
@@ -91,7 +93,6 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
             lateness[i] = tk.lateness_ns
             if i % 2000 == 1999:
                 gcc.collect(0)
-    sys.setswitchinterval(old_interval)
     return {"rw": rw, "compute": compute, "lateness": lateness, "missed_feedback": missed, "overruns": overruns,
             "faults": faults}
 
@@ -106,13 +107,11 @@ def bench_can(args: Any) -> dict[str, Any]:
     rate = 2000.0
     out: dict[str, Any] = {"seconds": seconds, "tick_rate_hz": rate, "bitrate_bit_s": 1_000_000}
     if getattr(args, "rt", False):
-        from server.rt import configure_realtime
+        from server.rt import configure_realtime, default_loop_cpu
 
-        import os
-
-        # as `sealab control` does: FIFO 80 on the last CPU, before the device thread starts
+        # as `sealab control` does: FIFO 80 on the loop's CPU, before the device thread starts
         # (it inherits both, so the two share one CPU as in `sealab serve --backend can-emulated`)
-        out["rt_warnings"] = configure_realtime(80, (os.cpu_count() or 1) - 1)
+        out["rt_warnings"] = configure_realtime(80, default_loop_cpu())
     # count every miss (the figures are the point), never fault on a burst
     can_b = EmulatedCanBackend(tick_rate_hz=rate, bitrate=1_000_000, max_missed=10**9)
     with can_b:

@@ -65,12 +65,12 @@ from hardware import Backend, BackendError, BackendIOError, BackendState, Backen
 from server.cli import json_safe as _json_clean
 from server.layout import ACK_OK, WriterState
 from server.rt import DEFAULT_SPIN_NS
+from server.shm import CommandDecodeError, StateSegment
 
 LOOP_SWITCH_INTERVAL_S = 50e-6
 """The interpreter's GIL switch interval while the loop runs, s (default 5 ms): a thread of
 the process that holds the GIL when the loop wakes (command worker, emulated CAN device)
 gives it back within this time."""
-from server.shm import CommandDecodeError, StateSegment
 
 __all__ = ["Fault", "ControlLoop", "CommandError", "DEFAULT_SHM_NAME", "main", "register"]
 
