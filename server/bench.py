@@ -116,6 +116,30 @@ def timing_figures(lateness_ns: Any, compute_ns: Any, period_us: float = 500.0) 
     }
 
 
+class RingTiming:
+    """Every tick's lateness and compute time, drained from the ring as it goes: call
+    :meth:`drain` at least every 30 s (the ring holds 32.8 s), then :meth:`figures`."""
+
+    def __init__(self, seg: Any) -> None:
+        self.seg = seg
+        self.seq = seg.write_count - 1  # the newest record written; since() returns later ones
+        self._lat: list[Any] = []
+        self._comp: list[Any] = []
+
+    def drain(self) -> None:
+        res = self.seg.since(self.seq)
+        self.seq = res.last_seq
+        if res.records.size:
+            self._lat.append(res.records["lateness_ns"].copy())
+            self._comp.append(res.records["compute_ns"].copy())
+
+    def figures(self) -> dict[str, Any]:
+        """:func:`timing_figures` of every tick drained so far."""
+        import numpy as np
+
+        return timing_figures(np.concatenate(self._lat), np.concatenate(self._comp), 1e6 / self.seg.tick_rate_hz)
+
+
 def _proc_cpu_s(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         parts = f.read().rsplit(")", 1)[1].split()
@@ -165,16 +189,11 @@ def bench_loop(args: Any) -> dict[str, Any]:
         time.sleep(1.0)  # let the reader attach
         seg = client.seg
         # -- phase 1: lateness while another process reads at 100 Hz --------------------------
-        seq = seg.write_count - 1  # the newest record written; since() returns later ones
-        lat, comp = [], []
+        timing = RingTiming(seg)
         cpu0, t0 = _proc_cpu_s(proc.pid), time.monotonic()
         while time.monotonic() - t0 < seconds:
             time.sleep(1.0)
-            res = seg.since(seq)
-            seq = res.last_seq
-            if res.records.size:
-                lat.append(res.records["lateness_ns"].copy())
-                comp.append(res.records["compute_ns"].copy())
+            timing.drain()
         cpu_s = _proc_cpu_s(proc.pid) - cpu0
         wall = time.monotonic() - t0
         # -- phase 2: commands and reads ------------------------------------------------------
@@ -197,7 +216,7 @@ def bench_loop(args: Any) -> dict[str, Any]:
             time.sleep(0.1)
         reader.join(timeout=20)
         out["seconds"] = wall
-        out.update(timing_figures(np.concatenate(lat), np.concatenate(comp), 1e6 / seg.tick_rate_hz))
+        out.update(timing.figures())
         out.update({
             "loop_cpu_percent": 100 * cpu_s / wall,
             "command_applied_ticks_p99": float(np.percentile(cmd_ticks, 99)) if cmd_ticks else math.nan,

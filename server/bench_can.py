@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 import time
 from typing import Any
@@ -199,12 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--rt", action="store_true", help="SCHED_FIFO + locked memory first (if permitted)")
     args = p.parse_args(argv)
-    out = bench_can(args)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:32s} {v:.3f}" if isinstance(v, float) else f"{k:32s} {v}")
+    from server.cli import print_figures
+
+    print_figures(bench_can(args), as_json=args.json)
     return 0
 
 

@@ -93,8 +93,8 @@ def _rest_load(port: int, rps: float, seconds: float, out: dict[str, Any]) -> No
 def bench_load(args: Any) -> dict[str, Any]:
     import httpx
 
+    from server.bench import RingTiming
     from server.bench import _proc_cpu_s as _cpu_s
-    from server.bench import timing_figures
     from server.rt import default_loop_cpu, keep_off_cpus
     from server.shm import StateSegment
 
@@ -131,16 +131,11 @@ def bench_load(args: Any) -> dict[str, Any]:
         t0 = time.monotonic()
         th_ws.start()
         th_rest.start()
-        seq = seg.write_count - 1  # the newest record written; since() returns later ones
-        lat, comp = [], []
+        timing = RingTiming(seg)
         next_mem = t0 + 5
         while time.monotonic() - t0 < seconds:
             time.sleep(0.5)
-            res = seg.since(seq)
-            seq = res.last_seq
-            if res.records.size:
-                lat.append(res.records["lateness_ns"].copy())
-                comp.append(res.records["compute_ns"].copy())
+            timing.drain()
             if time.monotonic() >= next_mem:
                 next_mem += 5
                 mem["server"].append(_rss_mb(proc.pid))
@@ -150,7 +145,7 @@ def bench_load(args: Any) -> dict[str, Any]:
         th_ws.join(timeout=10)
         th_rest.join(timeout=10)
         stop = api.post("/api/recordings/stop").json()
-        out.update(timing_figures(np.concatenate(lat), np.concatenate(comp), 1e6 / seg.tick_rate_hz))
+        out.update(timing.figures())
         out.update({
             "recording_samples": stop.get("samples"), "recording_drops": stop.get("drops"),
             "stream_frames_per_client_per_s": float(np.mean(counts) / wall) if clients else 0.0,

@@ -193,7 +193,7 @@ def browser_figures(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any
 def server_cpu(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any]:
     """Phase 3: server CPU with no client, then with two browser clients (full panel), and the
     control loop's timing while they stream (every tick of the phase, from the ring)."""
-    from server.bench import timing_figures
+    from server.bench import RingTiming
 
     idle_s = max(2.0, seconds / 3)
     c0 = h.proc_cpu_s(srv.pid)
@@ -209,18 +209,13 @@ def server_cpu(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any]:
             _wait_filled(p)
         c0 = h.proc_cpu_s(srv.pid)
         t0 = time.monotonic()
-        seq0 = seg.write_count - 1
-        recs = []
+        timing = RingTiming(seg)
         while time.monotonic() - t0 < seconds:  # drain every second: the ring holds 32 s
             time.sleep(min(1.0, max(0.0, seconds - (time.monotonic() - t0))))
-            res = seg.since(seq0)
-            seq0 = res.last_seq
-            if res.records.size:
-                recs.append(res.records[["lateness_ns", "compute_ns"]].copy())
+            timing.drain()
         busy_pct = 100.0 * (h.proc_cpu_s(srv.pid) - c0) / (time.monotonic() - t0)
         fps = [p.evaluate("window.__sealab.summary().redraw_fps") for p in pages]
-    r = np.concatenate(recs)
-    loop = timing_figures(r["lateness_ns"], r["compute_ns"], 1e6 / seg.tick_rate_hz)
+    loop = timing.figures()
     return {"server_cpu_idle_pct": idle_pct, "server_cpu_2_clients_pct": busy_pct,
             "two_clients_redraw_fps": fps, **{f"loop_2_clients_{k}": v for k, v in loop.items()}}
 
@@ -260,12 +255,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m server.bench_panel", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=30.0, help="total timed length, s (three phases)")
     p.add_argument("--json", action="store_true")
-    out = bench_panel(p.parse_args(argv))
-    if p.parse_args(argv).json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:34s} {v:.3f}" if isinstance(v, float) else f"{k:34s} {v}")
+    from server.cli import print_figures
+
+    args = p.parse_args(argv)
+    print_figures(bench_panel(args), as_json=args.json)
     return 0
 
 

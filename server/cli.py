@@ -204,12 +204,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 print(f"sealab bench: unknown benchmark {args.what!r}; known: {', '.join(BENCHMARKS)}", file=sys.stderr)
                 return 2
         figures = fn(args)
-    if args.json:
+    print_figures(figures, as_json=args.json)
+    return 0
+
+
+def print_figures(figures: dict[str, Any], *, as_json: bool = False) -> None:
+    """A benchmark's figures: one strict-JSON object, or a name/value line each."""
+    if as_json:
         print(json.dumps(json_safe(figures)))
     else:
         for k, v in figures.items():
             print(f"  {k:36s} {_fmt(v)}")
-    return 0
 
 
 BENCHMARKS = ("core", "loop", "recorder", "can", "panel", "load")
