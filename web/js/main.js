@@ -1,14 +1,18 @@
-// SEA Lab panel: wires the stream, the plots, the editors and the header controls.
+// SEA Lab panel: the one place that wires core (api, stream, ring, ui, protocol) to the
+// panels (plots, reference, gains, controls, recordings, viser); panels never import each
+// other, so every connection between them is made here.
 
-import { BucketRing } from "./ring.js";
-import { StreamClient } from "./stream.js";
-import { PlotPanel, STREAM_SIGNALS, RING_SIGNALS, deriveSignals } from "./plots.js";
-import { ReferenceEditor } from "./reference.js";
-import { GainsPanel } from "./gains.js";
-import { Controls } from "./controls.js";
-import { ViserPane } from "./viser.js";
-import { $, fmt, toast } from "./ui.js";
-import { mountRecordings } from "./recordings.js";
+import { api } from "./core/api.js";
+import { signalCatalogue } from "./core/protocol.js";
+import { BucketRing } from "./core/ring.js";
+import { StreamClient } from "./core/stream.js";
+import { $, fmt, toast } from "./core/ui.js";
+import { Controls } from "./panels/controls.js";
+import { GainsPanel } from "./panels/gains.js";
+import { PlotPanel, deriveSignals, plotSignals } from "./panels/plots.js";
+import { mountRecordings } from "./panels/recordings.js";
+import { ReferenceEditor } from "./panels/reference.js";
+import { ViserPane } from "./panels/viser.js";
 
 const params = new URLSearchParams(location.search);
 /** Window length (s) -> buckets per second of loop time: ~2000 buckets per window, each a
@@ -17,9 +21,7 @@ const BUCKETS_PER_S = { 2: 1000, 5: 400, 10: 200, 20: 100 };
 const RATE_HZ = +(params.get("rate") || 60);      // frames per second asked from the server
 const RING_CAPACITY = 32768;                       // buckets per signal kept in the browser
 
-const ring = new BucketRing(RING_SIGNALS, RING_CAPACITY);
-const only = params.get("plots") ? params.get("plots").split(",") : null;   // e.g. ?plots=position,error
-const plots = new PlotPanel($("#plots"), ring, { only });
+// -- header and editors: usable at once (the E-stop never waits for the plots) ----------
 const controls = new Controls();
 const gains = new GainsPanel($("#gains"));
 const reference = new ReferenceEditor($("#reference"));
@@ -34,8 +36,55 @@ controls.onStatus = (st) => {
 };
 controls.onPreset = () => gains.refresh();
 
+// GET /api/status whenever the stream's status frames are not arriving
+setInterval(() => {
+  if (performance.now() - lastWsStatus > 1500) controls.poll();
+}, 1000);
+controls.poll();
+controls.loadPresets();
+gains.load().catch((err) => { $("#gains-error").textContent = `parameters: ${err.message}`; });
+
+// -- keyboard ------------------------------------------------------------------------------
+let plots = null;     // set once the signal list is known
+let setWindow = null;
+function typing(el) {
+  return el && (el.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(el.tagName)) && el.type !== "range" && el.type !== "checkbox";
+}
+document.addEventListener("keydown", (e) => {
+  if (e.key === "Escape" && !typing(document.activeElement)) { e.preventDefault(); controls.estop(); return; }
+  if (typing(document.activeElement) || e.ctrlKey || e.metaKey || e.altKey) return;
+  if (e.key === "?") { $("#shortcuts").toggleAttribute("open"); return; }
+  if (!plots) return;
+  const winKeys = { 1: 2, 2: 5, 3: 10, 4: 20 };
+  if (e.key === " " || e.key === "p") { e.preventDefault(); plots.setPaused(!plots.paused); }
+  else if (e.key === "r") plots.resetZoom();
+  else if (winKeys[e.key]) setWindow(winKeys[e.key]);
+});
+
+const lower = mountRecordings();
+
+// -- the signals: from GET /api/signals (names, units, meanings) ---------------------------
+async function loadSignals() {
+  for (let waitMs = 500; ; waitMs = Math.min(2 * waitMs, 5000)) {
+    try {
+      return await api.signals();
+    } catch (err) {
+      toast(`signals: ${err.message}; retrying`, "error", Math.min(waitMs, 4000));
+      await new Promise((resolve) => setTimeout(resolve, waitMs));
+    }
+  }
+}
+const catalogue = signalCatalogue(await loadSignals());
+const wanted = plotSignals(catalogue);
+if (wanted.missing.length) toast(`plots: the server has no signal ${wanted.missing.join(", ")}`, "error", 8000);
+
+// -- plots and stream ------------------------------------------------------------------------
+const ring = new BucketRing(wanted.ring, RING_CAPACITY);
+const only = params.get("plots") ? params.get("plots").split(",") : null;   // e.g. ?plots=position,error
+plots = new PlotPanel($("#plots"), ring, { signals: wanted.info, only });
+
 const stream = new StreamClient({
-  signals: STREAM_SIGNALS,
+  signals: wanted.stream,
   rateHz: RATE_HZ,
   bucketsPerS: BUCKETS_PER_S[plots.windowS],
   onFrame: (frame) => {
@@ -55,22 +104,14 @@ const stream = new StreamClient({
 });
 stream.start();
 
-// GET /api/status whenever the stream's status frames are not arriving
-setInterval(() => {
-  if (performance.now() - lastWsStatus > 1500) controls.poll();
-}, 1000);
-controls.poll();
-controls.loadPresets();
-gains.load().catch((err) => { $("#gains-error").textContent = `parameters: ${err.message}`; });
-
 // -- plot toolbar ------------------------------------------------------------------------
 const winSel = $("#window-select");
 winSel.value = String(plots.windowS);
-function setWindow(s) {
+setWindow = (s) => {
   plots.setWindow(s);
   winSel.value = String(s);
   stream.resubscribe({ bucketsPerS: BUCKETS_PER_S[s] });
-}
+};
 winSel.addEventListener("change", () => setWindow(+winSel.value));
 const pauseBtn = $("#pause");
 pauseBtn.addEventListener("click", () => plots.setPaused(!plots.paused));
@@ -93,21 +134,8 @@ setInterval(() => {
     `${st.ticksPerBucket || "–"} ticks/bucket · lost ${st.lost}`;
 }, 500);
 
-// -- keyboard ------------------------------------------------------------------------------
-function typing(el) {
-  return el && (el.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(el.tagName)) && el.type !== "range" && el.type !== "checkbox";
-}
-document.addEventListener("keydown", (e) => {
-  if (e.key === "Escape" && !typing(document.activeElement)) { e.preventDefault(); controls.estop(); return; }
-  if (typing(document.activeElement) || e.ctrlKey || e.metaKey || e.altKey) return;
-  const winKeys = { 1: 2, 2: 5, 3: 10, 4: 20 };
-  if (e.key === " " || e.key === "p") { e.preventDefault(); plots.setPaused(!plots.paused); }
-  else if (e.key === "r") plots.resetZoom();
-  else if (winKeys[e.key]) setWindow(winKeys[e.key]);
-  else if (e.key === "?") $("#shortcuts").toggleAttribute("open");
-});
-
-const lower = mountRecordings();
-
 // for the browser tests and server/bench_panel.py
-window.__sealab = { ring, plots, stream, controls, gains, reference, viser, lower, summary: () => ({ ...plots.summary(), stream: { ...stream.stats } }) };
+window.__sealab = {
+  ring, plots, stream, controls, gains, reference, viser, lower, signals: catalogue,
+  summary: () => ({ ...plots.summary(), stream: { ...stream.stats } }),
+};

@@ -1,26 +1,29 @@
 import { session } from "./api.js";
+import { FRAME_HEADER_BYTES, FRAME_MAGIC, readHeader } from "./protocol.js";
 
 // WebSocket /ws/stream client: subscribes, decodes the SLB1 binary frames into a BucketRing,
-// forwards status text frames. Reconnects with backoff. See docs/api.md "Live stream".
-
-const MAGIC = 0x31424c53; // "SLB1" read as little-endian uint32
+// forwards status text frames. Reconnects with backoff. See docs/api.md "Live stream"; the
+// header layout is core/protocol.js FRAME_HEADER.
 
 /** Decode one binary frame. Returns {signals, buckets, ticksPerBucket, seq, lost, t, min, max, index}. */
 export function decodeFrame(buf, signalNames) {
   const dv = new DataView(buf);
-  if (buf.byteLength < 32 || dv.getUint32(0, true) !== MAGIC) throw new Error("not an SLB1 frame");
-  const S = dv.getUint32(4, true);
-  const B = dv.getUint32(8, true);
-  const tpb = dv.getUint32(12, true);
-  const seq = Number(dv.getBigUint64(16, true));
-  const lost = Number(dv.getBigUint64(24, true));
-  const need = 32 + 8 * B + 8 * B * S;
+  if (buf.byteLength < FRAME_HEADER_BYTES) throw new Error("not an SLB1 frame");
+  const hd = readHeader(dv);
+  if (hd.magic !== FRAME_MAGIC) throw new Error("not an SLB1 frame");
+  const S = hd.n_signals;
+  const B = hd.n_buckets;
+  const tpb = hd.ticks_per_bucket;
+  const seq = hd.seq_last;
+  const lost = hd.lost;
+  const H = FRAME_HEADER_BYTES;
+  const need = H + 8 * B + 8 * B * S;
   if (buf.byteLength < need) throw new Error(`short SLB1 frame: ${buf.byteLength} < ${need} bytes`);
   // copy (not view) so that alignment never matters; frames are small
-  const t = new Float64Array(buf.slice(32, 32 + 8 * B));
+  const t = new Float64Array(buf.slice(H, H + 8 * B));
   const min = [];
   const max = [];
-  let off = 32 + 8 * B;
+  let off = H + 8 * B;
   for (let s = 0; s < S; s++) {
     min.push(new Float32Array(buf.slice(off, off + 4 * B))); off += 4 * B;
     max.push(new Float32Array(buf.slice(off, off + 4 * B))); off += 4 * B;

@@ -2,8 +2,8 @@
 // Edits are staged (highlighted) until Apply (PATCH /api/params, Enter in a field);
 // Revert returns to the values the loop runs with.  422 messages appear next to their field.
 
-import { api, ApiError } from "./api.js";
-import { h, fmt, toast } from "./ui.js";
+import { api, ApiError } from "../core/api.js";
+import { h, fmt, toast } from "../core/ui.js";
 
 const SLIDER_STEPS = 1000;   // resolution of a log-scale slider
 const GROUP_ORDER = ["position", "force", "observer", "sensors", "safety"];

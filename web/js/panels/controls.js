@@ -1,7 +1,7 @@
 // Header controls: loop health, mode switch, enable/disable, presets, emergency stop, faults.
 
-import { api } from "./api.js";
-import { h, fmt, toast, $ } from "./ui.js";
+import { api } from "../core/api.js";
+import { h, fmt, toast, $ } from "../core/ui.js";
 
 export class Controls {
   constructor() {

@@ -2,8 +2,8 @@
 // (run a preset on the live loop, recorded; list the runs and their metrics).
 // REST: /api/recordings*, /api/experiments* (docs/api.md).
 
-import { api, session } from "./api.js";
-import { $, fmt, h, toast } from "./ui.js";
+import { api, session } from "../core/api.js";
+import { $, fmt, h, toast } from "../core/ui.js";
 
 const MB = 1024 * 1024;
 

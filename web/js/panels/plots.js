@@ -5,99 +5,112 @@
 // Drag on a plot to zoom in time (all plots follow and the view freezes); double-click to
 // return to the live window.  Space/P pauses.
 
-import uPlot from "/vendor/uplot/uPlot.esm.js";
-import { h, fmt } from "./ui.js";
+import uPlot from "../core/uplot.js";
+import { h, fmt } from "../core/ui.js";
 
-/** Plot definitions: title, per-axis units, and the signals (ring names) drawn in each. */
+/** Plot definitions: title and the signals drawn in each, by name: the server's signals
+ * (GET /api/signals, and the stream's own, core/protocol.js) or BROWSER_SIGNALS.  Units,
+ * hence axes (first unit left, others right), come from the signal catalogue. */
 export const PLOTS = [
   {
     id: "position", title: "Link position vs reference",
-    axes: [{ scale: "rad", unit: "rad" }],
     sigs: [
-      { name: "q_true_rad", label: "q (true)", color: "#4fc3f7", scale: "rad" },
-      { name: "q_rad", label: "q (measured)", color: "#9575cd", scale: "rad", show: false },
-      { name: "q_des_rad", label: "q_des", color: "#ffb74d", scale: "rad", dash: [6, 3] },
+      { name: "q_true_rad", label: "q (true)", color: "#4fc3f7" },
+      { name: "q_rad", label: "q (measured)", color: "#9575cd", show: false },
+      { name: "q_des_rad", label: "q_des", color: "#ffb74d", dash: [6, 3] },
     ],
   },
   {
     id: "error", title: "Tracking error",
-    axes: [{ scale: "rad", unit: "rad" }, { scale: "Nm", unit: "N·m", side: 1 }],
     sigs: [
-      { name: "e_q_rad", label: "e_q = q_des − q", color: "#e57373", scale: "rad" },
-      { name: "e_tau_s_Nm", label: "e_τs = τs,des − τs", color: "#81c784", scale: "Nm", show: false },
+      { name: "e_q_rad", label: "e_q = q_des − q", color: "#e57373" },
+      { name: "e_tau_s_Nm", label: "e_τs = τs,des − τs", color: "#81c784", show: false },
     ],
   },
   {
     id: "motor", title: "Motor torque (link side)",
-    axes: [{ scale: "Nm", unit: "N·m" }],
     sigs: [
-      { name: "tau_m_applied_Nm", label: "τm applied", color: "#ba68c8", scale: "Nm" },
-      { name: "tau_m_Nm", label: "τm commanded", color: "#90a4ae", scale: "Nm", show: false },
+      { name: "tau_m_applied_Nm", label: "τm applied", color: "#ba68c8" },
+      { name: "tau_m_Nm", label: "τm commanded", color: "#90a4ae", show: false },
     ],
   },
   {
     id: "spring", title: "Spring torque vs reference",
-    axes: [{ scale: "Nm", unit: "N·m" }],
     sigs: [
-      { name: "tau_s_Nm", label: "τs (measured)", color: "#4db6ac", scale: "Nm" },
-      { name: "tau_s_true_Nm", label: "τs (true)", color: "#aed581", scale: "Nm", show: false },
-      { name: "tau_s_des_Nm", label: "τs,des", color: "#ffb74d", scale: "Nm", dash: [6, 3] },
+      { name: "tau_s_Nm", label: "τs (measured)", color: "#4db6ac" },
+      { name: "tau_s_true_Nm", label: "τs (true)", color: "#aed581", show: false },
+      { name: "tau_s_des_Nm", label: "τs,des", color: "#ffb74d", dash: [6, 3] },
     ],
   },
   {
     id: "dob", title: "Disturbance estimates",
-    axes: [{ scale: "acc", unit: "rad/s²" }],
     sigs: [
-      { name: "d2_hat_rad_s2", label: "d̂2", color: "#f06292", scale: "acc" },
-      { name: "d4_hat_rad_s2", label: "d̂4", color: "#7986cb", scale: "acc" },
-      { name: "d_force_hat_rad_s2", label: "d̂F", color: "#dce775", scale: "acc", show: false },
+      { name: "d2_hat_rad_s2", label: "d̂2", color: "#f06292" },
+      { name: "d4_hat_rad_s2", label: "d̂4", color: "#7986cb" },
+      { name: "d_force_hat_rad_s2", label: "d̂F", color: "#dce775", show: false },
     ],
   },
   {
-    id: "timing", title: "Loop timing",
-    axes: [{ scale: "us", unit: "µs", min0: true }],
+    id: "timing", title: "Loop timing", min0: true,
     sigs: [
-      { name: "lateness_us", label: "lateness", color: "#ff8a65", scale: "us" },
-      { name: "compute_us", label: "compute", color: "#4dd0e1", scale: "us" },
+      { name: "lateness_us", label: "lateness", color: "#ff8a65" },
+      { name: "compute_us", label: "compute", color: "#4dd0e1" },
     ],
   },
 ];
 
-/** Record fields the plots need from the stream (derived ones are computed in main.js). */
-export const STREAM_SIGNALS = [
-  "q_rad", "q_true_rad", "q_des_rad", "tau_m_applied_Nm", "tau_m_Nm", "tau_s_Nm", "tau_s_true_Nm",
-  "tau_s_des_Nm", "d2_hat_rad_s2", "d4_hat_rad_s2", "d_force_hat_rad_s2", "lateness_ns", "compute_ns",
-  "e_q_rad", "e_q_true_rad", "e_tau_s_Nm", "e_tau_s_true_Nm",
-];
+/** Signals computed in the browser (deriveSignals): a streamed signal in `fromUnit`, scaled. */
+export const BROWSER_SIGNALS = {
+  lateness_us: { from: "lateness_ns", fromUnit: "ns", factor: 1e-3, unit: "µs" },
+  compute_us: { from: "compute_ns", fromUnit: "ns", factor: 1e-3, unit: "µs" },
+};
+
+/** Where the frame carries the simulator's truth (finite), the error plot shows the true error. */
+export const PREFER_TRUTH = { e_q_rad: "e_q_true_rad", e_tau_s_Nm: "e_tau_s_true_Nm" };
+
+/**
+ * What the plots need, given the signal catalogue (core/protocol.js signalCatalogue of
+ * GET /api/signals): `stream` the names to subscribe to, `ring` the names the plots read,
+ * `info` name -> {name, unit, doc} for each of those, `missing` plotted names the server
+ * does not have (left out of the plots).
+ */
+export function plotSignals(catalogue) {
+  const info = new Map();
+  const stream = new Set();
+  const missing = [];
+  for (const name of new Set(PLOTS.flatMap((p) => p.sigs.map((s) => s.name)))) {
+    const b = BROWSER_SIGNALS[name];
+    const src = catalogue.get(b ? b.from : name);
+    if (!src || (b && src.unit !== b.fromUnit)) { missing.push(name); continue; }
+    info.set(name, b ? { name, unit: b.unit, doc: `${src.doc} (${src.name} × ${b.factor})` } : src);
+    stream.add(src.name);
+    const truth = PREFER_TRUTH[name];
+    if (truth && catalogue.has(truth)) stream.add(truth);
+  }
+  return { stream: [...stream], ring: [...info.keys()], info, missing };
+}
 
 /** Add derived signals to a decoded frame (in place): the true tracking errors and timing in µs. */
 export function deriveSignals(frame) {
   const B = frame.buckets;
-  const get = (n) => frame.index[n];
-  const add = (name, lo, hi) => {
-    frame.index[name] = frame.min.length;
-    frame.min.push(lo);
-    frame.max.push(hi ?? lo);
-  };
   // tracking errors: computed by the server per record before the bucket's min/max, so
   // within-bucket extremes are exact; the true error where the simulator gives it
-  const eTrue = get("e_q_true_rad");
-  if (eTrue !== undefined && B > 0 && Number.isFinite(frame.min[eTrue][B - 1])) frame.index.e_q_rad = eTrue;
-  const fTrue = get("e_tau_s_true_Nm");
-  if (fTrue !== undefined && B > 0 && Number.isFinite(frame.min[fTrue][B - 1])) frame.index.e_tau_s_Nm = fTrue;
-  for (const [src, dst] of [["lateness_ns", "lateness_us"], ["compute_ns", "compute_us"]]) {
-    const s = get(src);
+  for (const [name, truth] of Object.entries(PREFER_TRUTH)) {
+    const s = frame.index[truth];
+    if (s !== undefined && B > 0 && Number.isFinite(frame.min[s][B - 1])) frame.index[name] = s;
+  }
+  for (const [name, d] of Object.entries(BROWSER_SIGNALS)) {
+    const s = frame.index[d.from];
     if (s === undefined) continue;
     const lo = new Float32Array(B);
     const hi = new Float32Array(B);
-    for (let b = 0; b < B; b++) { lo[b] = frame.min[s][b] * 1e-3; hi[b] = frame.max[s][b] * 1e-3; }
-    add(dst, lo, hi);
+    for (let b = 0; b < B; b++) { lo[b] = frame.min[s][b] * d.factor; hi[b] = frame.max[s][b] * d.factor; }
+    frame.index[name] = frame.min.length;
+    frame.min.push(lo);
+    frame.max.push(hi);
   }
   return frame;
 }
-
-/** Names every plot reads from the ring. */
-export const RING_SIGNALS = [...new Set(PLOTS.flatMap((p) => p.sigs.map((s) => s.name)))];
 
 function hexA(color, alpha) {
   const a = Math.round(alpha * 255).toString(16).padStart(2, "0");
@@ -124,14 +137,23 @@ function lowerBound(t, x, i0, i1) {
   return i0;
 }
 
+/** The uPlot scale of a unit. */
+const scaleOf = (unit) => `u:${unit}`;
+
 class Plot {
-  constructor(def, container, owner) {
+  /** @param {Map<string, {unit: string, doc: string}>} info the signals' units and meanings */
+  constructor(def, container, owner, info) {
     this.def = def;
     this.owner = owner;
+    // one axis per unit, in order of appearance: the first left, the others right
+    const sigs = def.sigs.map((s) => ({ ...s, unit: info.get(s.name).unit, doc: info.get(s.name).doc }));
+    this.axes = [...new Set(sigs.map((s) => s.unit))].map((unit, i) => ({
+      scale: scaleOf(unit), unit: unit || "1", side: i === 0 ? 3 : 1, min0: !!def.min0,
+    }));
     this.root = h("section", { class: "plot", id: `plot-${def.id}`, "aria-label": def.title });
     this.legend = h("div", { class: "plot-legend" });
     this.readout = h("span", { class: "plot-readout" });
-    const units = def.axes.map((a) => a.unit).join(", ");
+    const units = this.axes.map((a) => a.unit).join(", ");
     this.root.append(
       h("header", { class: "plot-head" }, h("h3", {}, def.title, h("span", { class: "unit" }, ` [${units}]`)),
         this.legend, this.readout),
@@ -144,9 +166,9 @@ class Plot {
     const series = [{ label: "t", value: (u, v) => (v == null ? "–" : `${v.toFixed(3)} s`) }];
     const bands = [];
     this.groups = [];
-    def.sigs.forEach((s) => {
+    sigs.forEach((s) => {
       const show = s.show !== false;
-      const base = { scale: s.scale, stroke: s.color, width: 1, show, points: { show: false }, dash: s.dash, spanGaps: false };
+      const base = { scale: scaleOf(s.unit), stroke: s.color, width: 1, show, points: { show: false }, dash: s.dash, spanGaps: false };
       const iMin = series.length;
       series.push({ ...base, label: `${s.label} min` });
       series.push({ ...base, label: `${s.label} max` });
@@ -157,7 +179,7 @@ class Plot {
       { stroke: "#9aa4b2", grid: { stroke: "#2a313c", width: 1 }, ticks: { stroke: "#2a313c" }, size: 26,
         values: (u, vals) => vals.map((v) => `${+v.toFixed(3)}`), font: "11px system-ui" },
     ];
-    def.axes.forEach((a) => {
+    this.axes.forEach((a) => {
       axes.push({
         scale: a.scale, side: a.side === 1 ? 1 : 3, stroke: "#9aa4b2", font: "11px system-ui", size: 58,
         grid: { show: a.side !== 1, stroke: "#2a313c", width: 1 }, ticks: { stroke: "#2a313c" },
@@ -166,7 +188,7 @@ class Plot {
       });
     });
     const scales = { x: { time: false, auto: false } };
-    def.axes.forEach((a) => { scales[a.scale] = { auto: false }; });
+    this.axes.forEach((a) => { scales[a.scale] = { auto: false }; });
     this.empty = [new Float64Array(0), ...series.slice(1).map(() => new Float32Array(0))];
     const opts = {
       width: 400, height: 160,
@@ -197,7 +219,7 @@ class Plot {
     this.legendItems = this.groups.map((g) => {
       const item = h("button", {
         class: `legend-item${g.show ? "" : " off"}`, type: "button",
-        title: `${g.sig.name} (click to show/hide)`,
+        title: `${g.sig.name}: ${g.sig.doc} [${g.sig.unit || "1"}] (click to show/hide)`,
         onclick: () => {
           g.show = !g.show;
           item.classList.toggle("off", !g.show);
@@ -256,7 +278,7 @@ class Plot {
     const ranges = {};
     for (const g of this.groups) {
       if (!g.show) continue;
-      const sc = g.sig.scale;
+      const sc = scaleOf(g.sig.unit);
       ranges[sc] = finiteRange(data[g.iMin], i0, i1, ranges[sc]);
       ranges[sc] = finiteRange(data[g.iMax], i0, i1, ranges[sc]);
     }
@@ -264,7 +286,7 @@ class Plot {
     u.batch(() => {
       u.setData(data, false);
       u.setScale("x", { min: x0, max: x1 });
-      for (const a of this.def.axes) {
+      for (const a of this.axes) {
         let [lo, hi] = ranges[a.scale] || [Infinity, -Infinity];
         if (!(lo <= hi)) { lo = -1; hi = 1; }
         if (a.min0) lo = Math.min(0, lo);
@@ -282,9 +304,13 @@ class Plot {
 export class PlotPanel {
   /**
    * @param {HTMLElement} container
-   * @param {import("./ring.js").BucketRing} ring
+   * @param {import("../core/ring.js").BucketRing} ring
+   * @param {object} opts
+   * @param {Map<string, object>} opts.signals name -> {unit, doc} (plotSignals().info); plotted
+   *   signals not in it are left out, and so are plots left with none
+   * @param {string[] | null} opts.only plot ids to show (all if null)
    */
-  constructor(container, ring, { only = null } = {}) {
+  constructor(container, ring, { signals, only = null } = {}) {
     this.ring = ring;
     this.windowS = 10;
     this.paused = false;   // user pause
@@ -292,8 +318,10 @@ export class PlotPanel {
     this.snapshot = null;  // frozen data per plot while paused or zoomed
     this.dirty = true;
     this.drawnVersion = -1;
-    const defs = only ? PLOTS.filter((d) => only.includes(d.id)) : PLOTS;
-    this.plots = defs.map((d) => new Plot(d, container, this));
+    const defs = (only ? PLOTS.filter((d) => only.includes(d.id)) : PLOTS)
+      .map((d) => ({ ...d, sigs: d.sigs.filter((s) => signals.has(s.name)) }))
+      .filter((d) => d.sigs.length > 0);
+    this.plots = defs.map((d) => new Plot(d, container, this, signals));
     this.byId = Object.fromEntries(this.plots.map((p) => [p.def.id, p]));
     // performance figures (read by the panel's status line, the tests and server/bench_panel.py)
     this.metrics = { fps: 0, drawMs: [], paintLatencyMs: [], redraws: 0, rafs: 0, redrawTimes: [], painted: [] };

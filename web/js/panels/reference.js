@@ -3,9 +3,9 @@
 // peaks and the warnings are shown, and Apply (PUT /api/reference) is enabled only for the
 // reference whose preview is on screen.
 
-import uPlot from "/vendor/uplot/uPlot.esm.js";
-import { api, ApiError } from "./api.js";
-import { h, fmt, toast, debounce } from "./ui.js";
+import uPlot from "../core/uplot.js";
+import { api, ApiError } from "../core/api.js";
+import { h, fmt, toast, debounce } from "../core/ui.js";
 
 const TYPES = {
   sine: [

@@ -2,8 +2,8 @@
 // while it does not answer.  "Hide" unloads it (software WebGL costs a whole core); the
 // choice is remembered, and ?viser=0 starts with it hidden.
 
-import { $ } from "./ui.js";
-import { session } from "./api.js";
+import { $ } from "../core/ui.js";
+import { session } from "../core/api.js";
 
 const KEY = "sealab.viser.hidden";
 
