@@ -1,6 +1,16 @@
 #!/usr/bin/env bash
-# Set up everything the tests need, then run the whole suite.  Extra arguments go to pytest.
+# Set up everything the tests need, then run the whole suite in a random order (the seed is
+# printed: `-p randomly --randomly-seed=N` repeats it) under coverage, subprocesses included,
+# with the coverage per package printed and held to its minimums.  Extra arguments go to
+# pytest (then the minimums are not checked: a part of the suite covers less).
+#   bash scripts/test.sh                                  # everything (CI)
+#   bash scripts/test.sh -m "not browser and not rt and not slow" -p no:cov   # the fast part
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test
-exec .venv/bin/python -m pytest -q "$@"
+rm -f .coverage .coverage.*
+minimums=()
+if [ $# -eq 0 ]; then
+  minimums=(--cov-min control_core=90 --cov-min hardware=85 --cov-min server=80)
+fi
+exec .venv/bin/python -m pytest -q --cov --cov-report= "${minimums[@]}" "$@"

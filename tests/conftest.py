@@ -8,6 +8,8 @@ import pytest
 
 from control_core.scenario import PRESETS, SimResult, simulate
 
+pytest_plugins = ["tests.coverage_plugin"]
+
 
 @functools.lru_cache(maxsize=None)
 def run_preset(name: str) -> SimResult:

@@ -1,0 +1,56 @@
+"""Build step of the wheel: the browser panel goes into the package.
+
+``web/`` (HTML, CSS, ES modules) is copied into ``server/_panel/`` of the build, with uPlot's
+``dist/`` files from the npm registry as ``server/_panel/vendor/uplot/`` (``npm install`` is
+run in ``web/`` when uPlot is not there yet; nothing of it is committed).  A checkout serves
+``web/`` directly; an installed wheel serves its ``_panel/`` copy.  Everything else is in
+pyproject.toml.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+from setuptools import setup
+from setuptools.command.build_py import build_py
+
+HERE = Path(__file__).resolve().parent
+WEB = HERE / "web"
+PANEL_FILES = ("index.html", "css", "js", "package.json")
+
+
+def uplot_dist() -> Path:
+    """uPlot's dist folder under web/node_modules, installed from npm if missing."""
+    dist = WEB / "node_modules" / "uplot" / "dist"
+    if not dist.is_dir():
+        npm = shutil.which("npm")
+        if npm is None:
+            raise SystemExit("building the wheel needs npm (the panel's uPlot comes from the npm registry)")
+        subprocess.run([npm, "install", "--no-package-lock", "--no-audit", "--no-fund", "--loglevel=error"],
+                       cwd=WEB, check=True)
+    return dist
+
+
+class BuildWithPanel(build_py):
+    """build_py that also copies the panel into the package."""
+
+    def run(self) -> None:
+        super().run()
+        if not WEB.is_dir():  # building from an sdist that already holds server/_panel
+            return
+        target = Path(self.build_lib) / "server" / "_panel"
+        if target.exists():
+            shutil.rmtree(target)
+        target.mkdir(parents=True)
+        for name in PANEL_FILES:
+            src = WEB / name
+            if src.is_dir():
+                shutil.copytree(src, target / name)
+            elif src.exists():
+                shutil.copy2(src, target / name)
+        shutil.copytree(uplot_dist(), target / "vendor" / "uplot")
+
+
+setup(cmdclass={"build_py": BuildWithPanel})
