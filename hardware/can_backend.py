@@ -548,6 +548,7 @@ class EmulatedCanBackend(CanBackend):
         self._late_grace_ns = int(0.5e9 / tick_rate_hz)
         self._read_start_ns = 0
         self._stall_wait_max_ns = int(self.STALL_WAIT_MAX_S * 1e9)
+        self._resets_seen = 0
         super().__init__(interface=interface, channel=self.device.channel, bitrate=bitrate, node_id=node_id,
                          tick_rate_hz=tick_rate_hz, sensors=sensors, **kwargs, **bus_kwargs)
 
@@ -585,8 +586,22 @@ class EmulatedCanBackend(CanBackend):
 
     def _open(self) -> None:
         self._clock_offset_s = time.time() - time.monotonic()
+        self._resets_seen = self.device.resets
         self.device.start()
         super()._open()
+
+    def _read(self) -> Feedback:
+        dev = self.device
+        if dev.resets != self._resets_seen:
+            # the simulator was reset (device.reset_state) since the last read: the Initial
+            # sample, or the answer to a command the device handled before the reset, is the
+            # state before it.  Ask again (the held command), so that this read returns the
+            # reset state itself, as SimBackend's does.
+            self._resets_seen = dev.resets
+            if self._pending is not None or (self._expect is not None and self._expect == dev.reset_after_seq):
+                self._pending = None
+                self._expect = None
+        return super()._read()
 
     def _close(self) -> None:
         try:

@@ -184,6 +184,11 @@ class EmulatedSeaDevice:
         self._last_cmd_s = 0.0
         self._estop = False
         self._drop = 0
+        self.resets = 0
+        """How many times :meth:`reset_state` was called (the host side re-syncs on a change)."""
+        self.reset_after_seq: int | None = None
+        """Seq of the last SEA_CMD handled before the latest reset (its answer is the old state)."""
+        self._last_seq: int | None = None
         self._sample: Feedback | None = None  # newest simulator sample (end of the last tick)
         self._true: list[TrueSample | None] = [None] * 256  # by SEA_FB seq
         self._bus_free_s = 0.0
@@ -337,6 +342,8 @@ class EmulatedSeaDevice:
         """See :meth:`SimBackend.reset_state` (the next SEA_FB reports the new state)."""
         with self._lock:
             self.sim.reset_state(q0_rad)
+            self.reset_after_seq = self._last_seq
+            self.resets += 1
 
     def describe(self) -> dict[str, Any]:
         """:meth:`SimBackend.describe` plus the device state."""
@@ -466,6 +473,7 @@ class EmulatedSeaDevice:
         with self._lock:
             self.stats.commands += 1
             self._last_cmd_s = now_s
+            self._last_seq = cmd.seq
             before = self._state
             st = before
             if cmd.clear_fault and not cmd.enable and st is DeviceState.FAULT and not self._estop:

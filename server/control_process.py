@@ -15,7 +15,10 @@ Every tick (:meth:`ControlLoop.tick`)::
 
 Faults (bit values in :class:`Fault`) latch: the backend goes to its safe state (zero
 torque), the mode drops to idle, and everything but ``clear_fault``/``estop`` is refused
-until a ``clear_fault`` command.
+until a ``clear_fault`` command.  A read that times out holds the last torque for that tick;
+reads timing out for :data:`MAX_FEEDBACK_GAP_S` in a row latch BACKEND_TIMEOUT.  Any other exception from
+the backend's read or write (a backend error, or a bug in the backend) latches BACKEND_IO;
+one from the controller CONTROLLER_ERROR.
 
 Commands are JSON objects: ``{"op": ...}`` or ``{"ops": [{"op": ...}, ...]}`` (applied
 atomically: all ops are validated before any is applied).  Ops:
@@ -61,11 +64,24 @@ from control_core.controllers import MODE_CODES, MODES, ControlStack
 from control_core.params import ControllerConfig, ParameterError, SafetyLimits, flatten, with_updates
 from control_core.references import Reference, reference_from_dict
 from control_core.scenario import Scenario, _schedule_value, apply_settings, get_preset
-from hardware import Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, create_backend
+from hardware import (Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, Feedback,
+                      create_backend)
 from server.cli import json_safe as _json_clean
-from server.layout import ACK_OK, WriterState
+from server.layout import ACK_OK, WriterState, record_filler
 from server.rt import DEFAULT_SPIN_NS
 from server.shm import CommandDecodeError, StateSegment
+
+_clock_ns = time.monotonic_ns
+_fill_from_feedback = record_filler("feedback")  # the record fields taken from the backend's reading
+_fill_from_out = record_filler("out")  # ... and from the controller's TickOutput
+
+MAX_FEEDBACK_GAP_S = 0.020
+"""Longest the loop holds the last torque without feedback, s: after this many ticks of
+read timeouts in a row it latches BACKEND_TIMEOUT (40 ticks at 2 kHz; the CAN backend's own
+``max_missed`` default, at which it raises BackendIOError first)."""
+
+RHO_STATUS_PERIOD_S = 0.1
+"""While a ρ schedule changes ``rho_scale``, the status is republished at most this often, s."""
 
 LOOP_SWITCH_INTERVAL_S = 50e-6
 """The interpreter's GIL switch interval while the loop runs, s (default 5 ms): a thread of
@@ -114,7 +130,10 @@ class ControlLoop:
     """
 
     def __init__(self, backend: Backend, segment: StateSegment, *, config: ControllerConfig | None = None,
-                 safety: SafetyLimits | None = None, tick_rate_hz: float = 2000.0) -> None:
+                 safety: SafetyLimits | None = None, tick_rate_hz: float = 2000.0,
+                 max_missed_feedback: int | None = None) -> None:
+        """``max_missed_feedback``: read timeouts in a row that latch BACKEND_TIMEOUT (default
+        :data:`MAX_FEEDBACK_GAP_S` worth of ticks)."""
         self.backend = backend
         self.seg = segment
         self.tick_rate_hz = float(tick_rate_hz)
@@ -134,6 +153,13 @@ class ControlLoop:
         self.overruns = 0
         self.cmd_version = 0
         self.missed_feedback = 0
+        self.max_missed_feedback = (max(1, int(round(MAX_FEEDBACK_GAP_S * self.tick_rate_hz)))
+                                    if max_missed_feedback is None else int(max_missed_feedback))
+        if self.max_missed_feedback < 1:
+            raise ValueError(f"max_missed_feedback must be >= 1, got {max_missed_feedback!r}")
+        self._missed_in_row = 0
+        self._rho_status_every = max(1, int(round(RHO_STATUS_PERIOD_S * self.tick_rate_hz)))
+        self._rho_published = 1.0  #: rho_scale in the last published status
         self._last_tau = 0.0
         self.last_q_rad = 0.0  #: link angle of the newest reading, rad
         self._pending_ack: tuple[int, int, str] | None = None
@@ -407,10 +433,13 @@ class ControlLoop:
     def publish_status(self) -> None:
         """Write :meth:`status` into the segment's status block."""
         self._status_dirty = False
+        self._rho_published = self.stack.rho_scale
         self.seg.write_status(self.status())
 
     def latch(self, bits: int, reason: str) -> None:
         """Latch fault ``bits``: safe-stop the backend and drop to idle."""
+        if (self.fault & int(bits)) == int(bits) and self.backend.state != BackendState.ACTIVE:
+            return  # already latched and safe (a cause that persists, tick after tick)
         self._status_dirty = True
         first = self.fault == 0
         self.fault |= int(bits)
@@ -555,116 +584,152 @@ class ControlLoop:
 
     # -- the tick ---------------------------------------------------------------------
     def tick(self, lateness_ns: int = 0, wake_ns: int = 0, missed: bool = False) -> None:
-        """One control period: command, read, safety, control, write, record."""
-        clock = time.monotonic_ns
-        t_start = wake_ns or clock()
+        """One control period: commands, then read → guard → update → write → publish.
+
+        Each phase is one method; the hot path stays flat inside them (a method call is
+        ~0.1 µs of the 500 µs period).  A fault latched in any phase zeroes the torque from
+        that tick on.
+        """
+        t_start = wake_ns or _clock_ns()
         if missed:
             self.overruns += 1
         self.t_s = self.ticks * self.T
+        self._commands()
+        rec = self.seg.next_record()
+        fb = self._read()
+        if fb is None:
+            tau_cmd = tau = self._hold()
+        elif self._guard(fb):
+            tau_cmd, tau = self._update(fb)
+            tau = self._write(tau)
+        else:
+            tau_cmd = tau = 0.0
+        self._publish(rec, fb, tau_cmd, tau, t_start, lateness_ns)
+
+    # -- the phases of a tick --------------------------------------------------------------
+    def _commands(self) -> None:
+        """Take a new command (light ones are prepared here) and swap in what is ready."""
         if self._worker is None:
             self.poll_and_prepare()  # ticked by hand (tests)
         elif self.seg.command_pending():
             self.take_command()  # light commands: prepared here (tens of µs) and applied now
         if self._ready:
             self.apply_ready()
-        b = self.backend
-        stack = self.stack
-        rec = self.seg.next_record()
-        fb = None
+
+    def _read(self) -> Feedback | None:
+        """``backend.read()``; a timeout counts a missed sample (BACKEND_TIMEOUT after
+        ``max_missed_feedback`` in a row), any other error latches BACKEND_IO."""
         try:
-            fb = b.read()
-        except BackendTimeoutError:
+            fb = self.backend.read()
+        except BackendTimeoutError as exc:
             self.missed_feedback += 1
+            self._missed_in_row += 1
+            if self._missed_in_row >= self.max_missed_feedback and not self.fault & Fault.BACKEND_TIMEOUT:
+                self.latch(Fault.BACKEND_TIMEOUT, f"no feedback for {self._missed_in_row} ticks in a row: {exc}")
+            return None
         except BackendIOError as exc:
             self.latch(Fault.BACKEND_IO, f"backend I/O: {exc}")
+            return None
         except BackendError as exc:
             self.latch(Fault.BACKEND_IO, f"backend: {exc}")
-        tau_cmd = 0.0
-        tau = 0.0
-        if fb is None and b.state == BackendState.ACTIVE and not self.fault:
-            # no feedback this tick: hold the last torque (zero-order hold) so the device's
-            # watchdog stays fed and the next read is not delayed by a missing command
-            tau = tau_cmd = self._last_tau
-            try:
-                b.write(tau)
-            except BackendError as exc:
-                self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
-                tau = 0.0
-        if fb is not None:
-            q, th = fb.q_rad, fb.theta_rad
-            self.last_q_rad = q
-            if not (math.isfinite(q) and math.isfinite(th)):
-                self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
-            else:
-                s = self.safety
-                # position and deflection limits guard a running controller; in idle the
-                # backend applies no torque (a falling weight may swing past the limits)
-                if stack.mode == "idle":
-                    pass
-                elif not (s.q_min_rad <= q <= s.q_max_rad):
-                    self.latch(Fault.POSITION_LIMIT, f"link angle {q:.3f} rad outside [{s.q_min_rad}, {s.q_max_rad}]")
-                elif abs(th - q) > s.deflection_max_rad:
-                    self.latch(Fault.DEFLECTION_LIMIT, f"spring deflection {th - q:.3f} rad beyond ±{s.deflection_max_rad}")
-                if self.rho_schedule:
-                    stack.rho_scale = _schedule_value(self.rho_schedule, self.t_s - self.rho_t0)
-                try:
-                    tau = stack.step(self.t_s - self.ref_t0, q, th)
-                    tau_cmd = stack.out.tau_cmd_Nm
-                except Exception as exc:  # noqa: BLE001 - any controller bug must stop safely
-                    self.latch(Fault.CONTROLLER_ERROR, f"controller: {exc!r}")
-                    tau = 0.0
-                if not math.isfinite(tau_cmd):
-                    self.latch(Fault.TORQUE_NONFINITE, "non-finite torque command")
-                    tau = 0.0
-                if self.fault or not self.enabled:
-                    tau = 0.0
-                if b.state == BackendState.ACTIVE:
-                    try:
-                        b.write(tau)
-                    except BackendTimeoutError:
-                        self.missed_feedback += 1
-                    except BackendError as exc:
-                        self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
-                        tau = 0.0
-                else:
-                    tau = 0.0
-        # -- record --------------------------------------------------------------------
-        o = stack.out
+            return None
+        except Exception as exc:  # noqa: BLE001 - a bug in a backend (the base faulted it) must stop safely
+            self.latch(Fault.BACKEND_IO, f"backend read: {exc!r}")
+            return None
+        self._missed_in_row = 0
+        return fb
+
+    def _hold(self) -> float:
+        """No feedback this tick: hold the last torque (zero-order hold) so the device's
+        watchdog stays fed and the next read is not delayed by a missing command."""
+        b = self.backend
+        if b.state != BackendState.ACTIVE or self.fault:
+            return 0.0
+        tau = self._last_tau
+        try:
+            b.write(tau)
+        except Exception as exc:  # noqa: BLE001 - BackendError, or a bug in the backend
+            self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
+            return 0.0
+        return tau
+
+    def _guard(self, fb: Feedback) -> bool:
+        """Check the reading: non-finite angles latch SENSOR_NONFINITE (and skip the
+        controller); outside idle, the position and deflection limits latch their faults
+        (the controller still runs so its outputs are recorded; the torque is zero)."""
+        q, th = fb.q_rad, fb.theta_rad
+        self.last_q_rad = q
+        if not (math.isfinite(q) and math.isfinite(th)):
+            self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
+            return False
+        # the limits guard a running controller; in idle the backend applies no torque (a
+        # falling weight may swing past the limits)
+        if self.stack.mode != "idle":
+            s = self.safety
+            if not (s.q_min_rad <= q <= s.q_max_rad):
+                self.latch(Fault.POSITION_LIMIT, f"link angle {q:.3f} rad outside [{s.q_min_rad}, {s.q_max_rad}]")
+            elif abs(th - q) > s.deflection_max_rad:
+                self.latch(Fault.DEFLECTION_LIMIT, f"spring deflection {th - q:.3f} rad beyond ±{s.deflection_max_rad}")
+        return True
+
+    def _update(self, fb: Feedback) -> tuple[float, float]:
+        """The ρ schedule and ``ControlStack.step``: (commanded, to-apply) torque, N·m; zero
+        to apply when faulted or disabled."""
+        stack = self.stack
+        if self.rho_schedule:
+            stack.rho_scale = _schedule_value(self.rho_schedule, self.t_s - self.rho_t0)
+            if stack.rho_scale != self._rho_published and self.ticks % self._rho_status_every == 0:
+                self._status_dirty = True  # the status follows the schedule (GET /api/status)
+        try:
+            tau = stack.step(self.t_s - self.ref_t0, fb.q_rad, fb.theta_rad)
+            tau_cmd = stack.out.tau_cmd_Nm
+        except Exception as exc:  # noqa: BLE001 - any controller bug must stop safely
+            self.latch(Fault.CONTROLLER_ERROR, f"controller: {exc!r}")
+            return 0.0, 0.0
+        if not math.isfinite(tau_cmd):
+            self.latch(Fault.TORQUE_NONFINITE, "non-finite torque command")
+            return tau_cmd, 0.0
+        if self.fault or not self.enabled:
+            return tau_cmd, 0.0
+        return tau_cmd, tau
+
+    def _write(self, tau: float) -> float:
+        """``backend.write(tau)`` while the backend is active; the torque applied, N·m."""
+        b = self.backend
+        if b.state != BackendState.ACTIVE:
+            return 0.0
+        try:
+            b.write(tau)
+        except BackendTimeoutError:
+            self.missed_feedback += 1
+        except Exception as exc:  # noqa: BLE001 - BackendError, or a bug in the backend
+            self.latch(Fault.BACKEND_IO, f"backend write: {exc}")
+            return 0.0
+        return tau
+
+    def _publish(self, rec: Any, fb: Feedback | None, tau_cmd: float, tau: float, t_start: int,
+                 lateness_ns: int) -> None:
+        """Fill and commit the tick's record (generated from the layout's field sources),
+        then, in the idle time after it, the new status and the command's ack (a client that
+        sees the ack finds the record and the status updated)."""
+        stack = self.stack
         rec.t_ns = t_start
         rec.t_s = self.t_s
         rec.mode = MODE_CODES[stack.mode]
         rec.fault = self.fault
         rec.cmd_version = self.cmd_version
         if fb is not None:
-            rec.q_rad = fb.q_rad
-            rec.theta_rad = fb.theta_rad
-            rec.q_true_rad = fb.q_true_rad
-            rec.theta_true_rad = fb.theta_true_rad
+            _fill_from_feedback(rec, fb)
             rec.tau_s_Nm = stack.k_nom * (fb.theta_rad - fb.q_rad)
-            rec.tau_dis_Nm = fb.tau_dis_Nm
-            rec.tau_s_true_Nm = fb.tau_s_true_Nm
-            rec.tau_env_Nm = fb.tau_env_Nm
-        rec.q_dot_rad_s = o.q_dot_rad_s
-        rec.theta_dot_rad_s = o.theta_dot_rad_s
-        rec.q_des_rad = o.q_des_rad
-        rec.q_des_dot_rad_s = o.q_des_dot_rad_s
-        rec.tau_s_des_Nm = o.tau_s_des_Nm
+        _fill_from_out(rec, stack.out)
         rec.tau_m_Nm = tau_cmd
         rec.tau_m_applied_Nm = tau
         self._last_tau = tau
-        rec.d2_hat_rad_s2 = o.d2
-        rec.d2_dot_hat_rad_s3 = o.d2_dot
-        rec.d2_ddot_hat_rad_s4 = o.d2_ddot
-        rec.d4_hat_rad_s2 = o.d4
-        rec.d_force_hat_rad_s2 = o.d_force
-        rec.sigma = o.sigma
         rec.lateness_ns = min(lateness_ns, 2**31 - 1)
         rec.overruns = self.overruns
-        rec.compute_ns = min(clock() - t_start, 2**31 - 1)
+        rec.compute_ns = min(_clock_ns() - t_start, 2**31 - 1)
         self.seg.commit()
         self.ticks += 1
-        # idle time after the record: publish the new state, then ack (a client that sees the
-        # ack finds the record and the status updated)
         if self._pending_ack is not None:
             ack = self._pending_ack
             self._pending_ack = None
@@ -758,6 +823,10 @@ def run_process(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, _stop)
     options = json.loads(args.backend_options) if args.backend_options else {}
     backend = build_backend(args.backend, rate, options)
+    from server.shm import remove_stale_segments
+
+    for removed in remove_stale_segments():  # segments of crashed control processes
+        print(f"sealab control: {removed.message()}", file=sys.stderr, flush=True)
     seg = StateSegment.create(args.shm, tick_rate_hz=rate)
     try:
         # real-time first: threads a backend starts (e.g. the emulated CAN device) inherit the

@@ -65,12 +65,16 @@ ACK_SUPERSEDED: int = -1
 
 
 class Field(NamedTuple):
-    """One record field: name, numpy dtype string, unit ("" if dimensionless) and meaning."""
+    """One record field: name, numpy dtype string, unit ("" if dimensionless), meaning, and
+    where the control loop takes it from: ``"feedback.<attr>"`` (the backend's
+    :class:`hardware.base.Feedback`), ``"out.<attr>"`` (the controller's ``TickOutput``), or
+    ``""`` for a value the tick computes itself (time, mode, torque, timing)."""
 
     name: str
     dtype: str
     unit: str
     doc: str
+    source: str = ""
 
 
 # One line per signal. Order is the on-wire and on-file order.
@@ -81,27 +85,27 @@ RECORD_FIELDS: tuple[Field, ...] = (
     Field("mode", "i1", "", "control mode: 0 idle, 1 position, 2 force"),
     Field("fault", "u4", "", "fault bitmask"),
     Field("cmd_version", "u4", "", "version of the last applied command"),
-    Field("q_rad", "f8", "rad", "link angle, measured/filtered"),
-    Field("q_dot_rad_s", "f8", "rad/s", "link velocity, filtered"),
-    Field("theta_rad", "f8", "rad", "motor angle referred to the link side, measured/filtered"),
-    Field("theta_dot_rad_s", "f8", "rad/s", "motor velocity referred to the link side"),
-    Field("q_true_rad", "f8", "rad", "link angle, simulator truth (NaN on hardware)"),
-    Field("theta_true_rad", "f8", "rad", "motor angle, simulator truth (NaN on hardware)"),
-    Field("q_des_rad", "f8", "rad", "link angle reference"),
-    Field("q_des_dot_rad_s", "f8", "rad/s", "link velocity reference"),
+    Field("q_rad", "f8", "rad", "link angle, measured/filtered", "feedback.q_rad"),
+    Field("q_dot_rad_s", "f8", "rad/s", "link velocity, filtered", "out.q_dot_rad_s"),
+    Field("theta_rad", "f8", "rad", "motor angle referred to the link side, measured/filtered", "feedback.theta_rad"),
+    Field("theta_dot_rad_s", "f8", "rad/s", "motor velocity referred to the link side", "out.theta_dot_rad_s"),
+    Field("q_true_rad", "f8", "rad", "link angle, simulator truth (NaN on hardware)", "feedback.q_true_rad"),
+    Field("theta_true_rad", "f8", "rad", "motor angle, simulator truth (NaN on hardware)", "feedback.theta_true_rad"),
+    Field("q_des_rad", "f8", "rad", "link angle reference", "out.q_des_rad"),
+    Field("q_des_dot_rad_s", "f8", "rad/s", "link velocity reference", "out.q_des_dot_rad_s"),
     Field("tau_s_Nm", "f8", "N·m", "spring torque, measured"),
-    Field("tau_s_des_Nm", "f8", "N·m", "spring torque reference"),
+    Field("tau_s_des_Nm", "f8", "N·m", "spring torque reference", "out.tau_s_des_Nm"),
     Field("tau_m_Nm", "f8", "N·m", "commanded motor torque, link side"),
     Field("tau_m_applied_Nm", "f8", "N·m", "motor torque after saturation, link side"),
-    Field("tau_dis_Nm", "f8", "N·m", "injected external disturbance (simulator)"),
-    Field("tau_s_true_Nm", "f8", "N·m", "spring torque, simulator truth (NaN on hardware)"),
-    Field("tau_env_Nm", "f8", "N·m", "torque of the environment on the link (simulator)"),
-    Field("d2_hat_rad_s2", "f8", "rad/s²", "estimated lumped disturbance d2"),
-    Field("d2_dot_hat_rad_s3", "f8", "rad/s³", "estimated first derivative of d2"),
-    Field("d2_ddot_hat_rad_s4", "f8", "rad/s⁴", "estimated second derivative of d2"),
-    Field("d4_hat_rad_s2", "f8", "rad/s²", "estimated motor-side disturbance d4"),
-    Field("d_force_hat_rad_s2", "f8", "rad/s²", "estimated disturbance of the force loop"),
-    Field("sigma", "f8", "", "sliding variable"),
+    Field("tau_dis_Nm", "f8", "N·m", "injected external disturbance (simulator)", "feedback.tau_dis_Nm"),
+    Field("tau_s_true_Nm", "f8", "N·m", "spring torque, simulator truth (NaN on hardware)", "feedback.tau_s_true_Nm"),
+    Field("tau_env_Nm", "f8", "N·m", "torque of the environment on the link (simulator)", "feedback.tau_env_Nm"),
+    Field("d2_hat_rad_s2", "f8", "rad/s²", "estimated lumped disturbance d2", "out.d2"),
+    Field("d2_dot_hat_rad_s3", "f8", "rad/s³", "estimated first derivative of d2", "out.d2_dot"),
+    Field("d2_ddot_hat_rad_s4", "f8", "rad/s⁴", "estimated second derivative of d2", "out.d2_ddot"),
+    Field("d4_hat_rad_s2", "f8", "rad/s²", "estimated motor-side disturbance d4", "out.d4"),
+    Field("d_force_hat_rad_s2", "f8", "rad/s²", "estimated disturbance of the force loop", "out.d_force"),
+    Field("sigma", "f8", "", "sliding variable", "out.sigma"),
     Field("lateness_ns", "i4", "ns", "wake-up lateness against the tick deadline"),
     Field("compute_ns", "i4", "ns", "time from wake-up to record commit"),
     Field("overruns", "u4", "", "cumulative missed deadlines"),
@@ -140,6 +144,24 @@ if ctypes.sizeof(RecordStruct) != RECORD_DTYPE.itemsize or any(
     getattr(RecordStruct, f.name).offset != RECORD_DTYPE.fields[f.name][1] for f in RECORD_FIELDS
 ):  # pragma: no cover - guards a new field type whose C alignment differs from numpy's
     raise ImportError("RecordStruct does not match RECORD_DTYPE; check the field types")
+
+def record_filler(source: str) -> Any:
+    """A function ``fill(rec, obj)`` that copies every field whose :attr:`Field.source` is
+    ``"<source>.<attr>"`` from ``obj.<attr>`` into ``rec`` (a :class:`RecordStruct`).
+
+    Generated from :data:`RECORD_FIELDS` as straight-line attribute assignments (as fast as
+    hand-written ones, and never out of step with the table): the control loop's record
+    fill, with no per-tick loop over the fields.
+    """
+    prefix = source + "."
+    body = [f"    rec.{f.name} = obj.{f.source[len(prefix):]}" for f in RECORD_FIELDS if f.source.startswith(prefix)]
+    if not body:
+        raise ValueError(f"no record field comes from {source!r}")
+    code = f"def fill_from_{source}(rec, obj):\n" + "\n".join(body) + "\n"
+    namespace: dict[str, Any] = {}
+    exec(compile(code, f"<record_filler {source}>", "exec"), namespace)  # noqa: S102 - code from the table above
+    return namespace[f"fill_from_{source}"]
+
 
 HEADER_DTYPE: np.dtype = np.dtype(
     [

@@ -6,6 +6,10 @@ The control process runs in its own session: it keeps running (and keeps the act
 controlled) if the server dies; a restarted ``sealab serve`` on the same segment name
 reattaches to it.  Stopping the server normally (Ctrl-C, SIGTERM) also stops the control
 process it started, unless ``--keep-loop``.
+
+At start it removes the shared-memory segments left by crashed control processes (dead
+writer, see :func:`server.shm.remove_stale_segments`) and says which; at exit it removes the
+segment of the control process it started if that process died without removing it.
 """
 
 from __future__ import annotations
@@ -103,6 +107,30 @@ def _keep_off_the_loop_cpu(shm: str, reattached: bool) -> None:
     keep_off_cpus(loop_cpus)
 
 
+def _remove_stale_segments(*, name: str | None = None, stale_after_s: float = 1.0) -> None:
+    """Remove segments of dead control processes (:func:`server.shm.remove_stale_segments`)
+    and say which on stderr."""
+    from server.shm import remove_stale_segments
+
+    for removed in remove_stale_segments("" if name else None, name=name, stale_after_s=stale_after_s):
+        print(f"sealab serve: {removed.message()}", file=sys.stderr, flush=True)
+
+
+def _stop_recording(app: Any) -> None:
+    """Finish a recording still running when the server stops: the file is completed and the
+    recorder process ends before the server does (and before the control process is stopped,
+    so it drains every record)."""
+    recordings = getattr(app.state, "recordings", None)
+    if recordings is None or recordings.active is None:
+        return
+    try:
+        summary = recordings.stop()
+        print(f"sealab serve: stopped recording {summary.get('name')!r} ({summary.get('samples')} samples)",
+              file=sys.stderr, flush=True)
+    except Exception as exc:  # noqa: BLE001 - exiting anyway; the file stays recoverable
+        print(f"sealab serve: warning: the recording did not stop cleanly: {exc}", file=sys.stderr, flush=True)
+
+
 def serve(args: argparse.Namespace) -> int:
     from server.app import Hub, create_app
     from server.shm import SegmentNotFound, StateSegment
@@ -112,8 +140,9 @@ def serve(args: argparse.Namespace) -> int:
     # a SIGTERM during start-up must still stop what was started
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: sys.exit(0))
-    proc = view = hub = None
+    proc = view = hub = app = None
     try:
+        _remove_stale_segments()
         try:
             existing = StateSegment.attach(args.shm)
             running = existing.is_alive(0.5)
@@ -155,6 +184,8 @@ def serve(args: argparse.Namespace) -> int:
         server = _server_class()(uvicorn.Config(app, host=args.host, port=args.port, log_level="warning"))
         server.run()
     finally:
+        if app is not None:
+            _stop_recording(app)
         if view is not None:
             view.stop()
         if hub is not None:
@@ -165,6 +196,11 @@ def serve(args: argparse.Namespace) -> int:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.wait()
+        if proc is not None and proc.poll() is not None:
+            # it died (crash, kill -9) before it could remove its segment: we reaped it, so
+            # its pid is known dead and the heartbeat need not age
+            _remove_stale_segments(name=args.shm, stale_after_s=0.0)
     return 0
 
 

@@ -30,8 +30,13 @@ Readers (server, recorder, scripts) attach, never lock, and never block the writ
 
 Ownership: both sides take the segment out of Python's resource tracker, so neither a
 reader's exit nor the tracker of a crashed writer ever unlinks a segment it did not create
-this run. The writer unlinks on :meth:`StateSegment.close`; a segment left by a crashed
-writer is replaced by the next :meth:`StateSegment.create`.
+this run. The writer unlinks on :meth:`StateSegment.close`. A segment left by a crashed
+writer is replaced by the next :meth:`StateSegment.create` of the same name, and removed,
+whatever its name, by :func:`remove_stale_segments`, which ``sealab serve`` and ``sealab
+control`` call at start::
+
+    for r in remove_stale_segments():        # SEA Lab segments whose writer is dead
+        print(r.message())                   # "removed stale shared memory 'x' (14.8 MB): ..."
 
 Exceptions: :class:`ShmError` and its subclasses :class:`SegmentNotFound`,
 :class:`SegmentBusy`, :class:`LayoutMismatch`, :class:`RingOverrun`,
@@ -52,6 +57,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from multiprocessing import resource_tracker
 from multiprocessing.shared_memory import SharedMemory
+from stat import S_ISREG
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -86,6 +92,7 @@ __all__ = [
     "CommandDecodeError",
     "LayoutMismatch",
     "ReadResult",
+    "RemovedSegment",
     "RingOverrun",
     "SegmentBusy",
     "SegmentNotFound",
@@ -93,7 +100,16 @@ __all__ = [
     "StateSegment",
     "bench_shm",
     "pid_alive",
+    "remove_stale_segments",
 ]
+
+SHM_DIR = "/dev/shm"
+"""Where Linux keeps POSIX shared-memory segments (one file per segment name)."""
+
+CLEANUP_PREFIX_ENV = "SEALAB_SHM_CLEANUP_PREFIX"
+"""Environment variable: :func:`remove_stale_segments` only considers names starting with it
+(unset or empty: every name).  The test suite sets it so that its runs never touch the
+segments of another run on the same machine."""
 
 _log = logging.getLogger(__name__)
 
@@ -193,6 +209,173 @@ def pid_alive(pid: int) -> bool:
     # state is the field after the parenthesised command name, which may contain spaces
     state = stat[stat.rfind(b")") + 2 : stat.rfind(b")") + 3]
     return state not in (b"Z", b"X")
+
+
+def _process_start_monotonic_ns(pid: int) -> int | None:
+    """CLOCK_MONOTONIC time at which process ``pid`` started, ns (None if unknown).
+
+    ``/proc/PID/stat`` gives the start in clock ticks since boot (CLOCK_BOOTTIME); the time
+    spent suspended since is subtracted, so a suspend can only make the start look earlier.
+    """
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat_line = f.read()
+        ticks = int(stat_line[stat_line.rfind(b")") + 2 :].split()[19])  # field 22: starttime
+        hz = os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+    suspended_ns = time.clock_gettime_ns(time.CLOCK_BOOTTIME) - time.monotonic_ns()
+    return ticks * 1_000_000_000 // hz - suspended_ns
+
+
+def _writer_gone(header: np.void) -> str | None:
+    """Why the writer of a segment with ``header`` is gone, or None if it lives.
+
+    Gone: its pid is dead or a zombie, or the pid now belongs to a process that started after
+    the segment was created (a reused pid).
+    """
+    pid = int(header["writer_pid"])
+    if not pid_alive(pid):
+        return f"its writer pid {pid} is dead"
+    started_ns = _process_start_monotonic_ns(pid)
+    if started_ns is not None and started_ns > int(header["start_monotonic_ns"]) + 1_000_000_000:
+        return f"its writer pid {pid} is dead (the pid now belongs to a process started later)"
+    return None
+
+
+def _layout_problem(header: np.void, size_bytes: int) -> str | None:
+    """What makes a segment of ``size_bytes`` with ``header`` unreadable by this code, or
+    None if it is a SEA Lab segment of this layout (magic, version, hash, sizes)."""
+    magic = int(header["magic"])
+    if magic == 0:
+        return "it is still being initialised (magic 0)"
+    if magic != MAGIC:
+        return "it is not a SEA Lab segment"
+    checks = {
+        "layout_version": LAYOUT_VERSION,
+        "layout_hash": LAYOUT_HASH,
+        "record_size": RECORD_DTYPE.itemsize,
+        "ring_offset": RING_OFFSET,
+        "cmd_offset": CMD_OFFSET,
+    }
+    for key, want in checks.items():
+        if int(header[key]) != want:
+            return f"it has {key}={int(header[key])}, this code expects {want}"
+    capacity = int(header["ring_capacity"])
+    if capacity < 2 or size_bytes < segment_size(capacity):
+        return f"it is smaller ({size_bytes} bytes) than its ring capacity ({capacity} records)"
+    return None
+
+
+class RemovedSegment(NamedTuple):
+    """A segment removed by :func:`remove_stale_segments`."""
+
+    name: str
+    writer_pid: int
+    reason: str
+    size_bytes: int
+
+    def message(self) -> str:
+        """One line for the user: which segment, how big, why it was removed."""
+        return (
+            f"removed stale shared memory {self.name!r} "
+            f"({self.size_bytes / 1e6:.1f} MB): {self.reason}"
+        )
+
+
+def _read_header(path: str) -> tuple[np.void, os.stat_result] | None:
+    """The header of the regular file ``path`` and its stat, or None if it is not a regular
+    file big enough for a segment, or cannot be read.  Reads only; maps nothing."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        st = os.fstat(fd)
+        if not S_ISREG(st.st_mode) or st.st_size < RING_OFFSET:
+            return None
+        data = os.pread(fd, HEADER_DTYPE.itemsize, 0)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+    if len(data) < HEADER_DTYPE.itemsize:
+        return None
+    return np.frombuffer(data, HEADER_DTYPE)[0].copy(), st
+
+
+def remove_stale_segments(
+    prefix: str | None = None,
+    *,
+    name: str | None = None,
+    stale_after_s: float = 1.0,
+    shm_dir: str = SHM_DIR,
+) -> list[RemovedSegment]:
+    """Remove the SEA Lab segments whose writer is dead; return what was removed.
+
+    A writer that crashes (kill -9, a segfault, power loss of a process) leaves its segment
+    behind, and since names usually differ from run to run, no :meth:`StateSegment.create`
+    of the same name ever replaces it.  ``sealab serve`` and ``sealab control`` call this at
+    start and print each :meth:`RemovedSegment.message`.
+
+    A segment is removed only when all of these hold:
+
+    - it is a SEA Lab segment of this layout: the header's magic, layout version and hash,
+      record size and offsets match and the file is as large as its ring (any other file in
+      ``shm_dir`` is left alone, whatever its name);
+    - its writer is gone: the writer pid is dead or a zombie, or now belongs to a process that
+      started after the segment was created;
+    - its heartbeat is older than ``stale_after_s`` (a writer that beat that recently is taken
+      as alive, e.g. one whose pid this process cannot see from another pid namespace).
+
+    A segment whose writer lives is never removed, however old its heartbeat: a stalled or
+    stopped writer resumes (:meth:`StateSegment.create` of that very name is the one place
+    that replaces a live writer's segment after ``stale_after_s`` without a beat).  Runs under
+    the same lock as :meth:`StateSegment.create`, so a segment being created is never seen
+    half-made.
+
+    Args:
+        prefix: consider only names starting with this; None: the environment variable
+            ``SEALAB_SHM_CLEANUP_PREFIX`` (unset or empty: every name).
+        name: consider only the segment of this name.
+        stale_after_s: heartbeat age, s, beyond which a segment of a dead writer is removed.
+        shm_dir: the folder of POSIX shared memory; nothing is done if it does not exist.
+    """
+    if prefix is None:
+        prefix = os.environ.get(CLEANUP_PREFIX_ENV, "")
+    try:
+        names = sorted(os.listdir(shm_dir)) if name is None else [name]
+    except OSError:
+        return []
+    removed: list[RemovedSegment] = []
+    with _create_lock():
+        for entry in names:
+            if not entry.startswith(prefix) or "/" in entry:
+                continue
+            path = os.path.join(shm_dir, entry)
+            got = _read_header(path)
+            if got is None:
+                continue
+            header, st = got
+            if _layout_problem(header, st.st_size) is not None:
+                continue
+            gone = _writer_gone(header)
+            if gone is None:
+                continue
+            age_s = (time.monotonic_ns() - int(header["heartbeat_ns"])) / 1e9
+            if age_s <= stale_after_s:
+                continue
+            try:
+                now = os.stat(path, follow_symlinks=False)
+                if (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino):
+                    continue  # replaced since it was read
+                os.unlink(path)
+            except OSError:
+                continue  # removed meanwhile, or not ours to remove
+            reason = f"{gone}, last heartbeat {age_s:.1f} s ago"
+            _log.info("removed stale shared memory %r: %s", entry, reason)
+            removed.append(RemovedSegment(entry, int(header["writer_pid"]), reason, int(st.st_size)))
+    return removed
 
 
 @contextmanager
@@ -324,8 +507,9 @@ class StateSegment:
                     )
                 pid = int(h["writer_pid"])
                 age_s = (time.monotonic_ns() - int(h["heartbeat_ns"])) / 1e9
-                if not pid_alive(pid):
-                    reason = f"its writer pid {pid} is dead"
+                gone = _writer_gone(h)
+                if gone is not None:
+                    reason = gone
                 elif int(h["state"]) == WriterState.STOPPED:
                     reason = f"its writer pid {pid} stopped"
                 elif age_s > stale_after_s:
@@ -359,25 +543,11 @@ class StateSegment:
             if shm.size < RING_OFFSET:
                 raise LayoutMismatch(f"segment {name!r} is {shm.size} bytes, too small")
             h = np.ndarray((), HEADER_DTYPE, buffer=shm.buf, offset=0).copy()
-            magic = int(h["magic"])
-            if magic == 0:
+            if int(h["magic"]) == 0:
                 raise SegmentNotFound(f"segment {name!r} is still being initialised")
-            if magic != MAGIC:
-                raise LayoutMismatch(f"segment {name!r} is not a SEA Lab segment")
-            checks = {
-                "layout_version": LAYOUT_VERSION,
-                "layout_hash": LAYOUT_HASH,
-                "record_size": RECORD_DTYPE.itemsize,
-                "ring_offset": RING_OFFSET,
-                "cmd_offset": CMD_OFFSET,
-            }
-            for key, want in checks.items():
-                if int(h[key]) != want:
-                    raise LayoutMismatch(
-                        f"segment {name!r} has {key}={int(h[key])}, this code expects {want}"
-                    )
-            if shm.size < segment_size(int(h["ring_capacity"])):
-                raise LayoutMismatch(f"segment {name!r} is smaller than its ring capacity")
+            problem = _layout_problem(h, shm.size)
+            if problem is not None:
+                raise LayoutMismatch(f"segment {name!r}: {problem}")
         except BaseException:
             shm.close()
             raise

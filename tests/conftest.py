@@ -8,7 +8,7 @@ import pytest
 
 from control_core.scenario import PRESETS, SimResult, simulate
 
-pytest_plugins = ["tests.coverage_plugin"]
+pytest_plugins = ["tests.coverage_plugin", "tests.leakcheck_plugin"]
 
 
 @functools.lru_cache(maxsize=None)

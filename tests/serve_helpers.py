@@ -1,4 +1,18 @@
-"""Start a real `sealab serve` (control process + server) for tests."""
+"""Start a real `sealab serve` (control process + server) for tests.
+
+    with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
+        api.get("/api/status")
+
+:func:`serve` checks its own clean-up instead of hiding it: on exit it stops the server by
+SIGTERM and asserts that the server exited, that the control process it started ended and
+that its segment is gone, and that nothing else the server started still runs (with
+``--keep-loop`` it asserts the loop survived, then stops it itself and checks the same).  A
+test that kills the server or the loop itself must leave things so that this holds (e.g. stop
+an orphaned loop).  What is left despite that is killed, after the failure names it.
+
+The server's output (and its control process's, which shares it) goes to a file, shown in
+every time-out and failure message.
+"""
 
 from __future__ import annotations
 
@@ -9,67 +23,179 @@ import socket
 import subprocess
 import sys
 import time
-import uuid
-from typing import Iterator
+from collections.abc import Iterator
 
 import httpx
 
+from server.shm import StateSegment, pid_alive
+
+from .loop_helpers import (
+    output_tail,
+    popen_logged,
+    segment_exists,
+    stop_process,
+    test_segment_name,
+)
+from .waiting import WaitTimeout, wait_until
+
+__all__ = ["descendants", "free_port", "serve", "start_serve", "stop", "test_segment_name", "wait_ready",
+           "writer_pid"]
+
+_started: dict[int, subprocess.Popen] = {}  # port -> the `sealab serve` started on it
+
 
 def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def start_serve(shm: str, port: int, *extra: str, recordings: str | None = None) -> subprocess.Popen:
+    """Start ``sealab serve --port PORT --shm SHM *extra`` with its output in a log file."""
     env = dict(os.environ)
     cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--shm", shm, *extra]
     if recordings:
         env["SEALAB_RECORDINGS"] = recordings
-    return subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+    proc = popen_logged(cmd, f"serve-{shm}-{port}", env=env)
+    _started[port] = proc
+    return proc
 
 
-def wait_ready(port: int, timeout_s: float = 30.0, token: str | None = None) -> httpx.Client:
+def wait_ready(port: int, timeout_s: float = 30.0, token: str | None = None,
+               proc: subprocess.Popen | None = None) -> httpx.Client:
+    """A client of the server on ``port`` once ``/api/status`` answers 200.
+
+    Fails at once if the server (``proc``, by default the one :func:`start_serve` started on
+    ``port``) exits, and on time-out; both messages carry its output."""
+    proc = proc or _started.get(port)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0, headers=headers)
     deadline = time.monotonic() + timeout_s
+    last = ""
     while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            client.close()
+            raise AssertionError(f"sealab serve on port {port} ended before it was ready: {output_tail(proc)}")
         try:
-            if client.get("/api/status").status_code == 200:
+            r = client.get("/api/status")
+            if r.status_code == 200:
                 return client
-        except httpx.HTTPError:
-            pass
+            last = f"{r.status_code} {r.text[:200]}"
+        except httpx.HTTPError as exc:
+            last = repr(exc)
         time.sleep(0.1)
-    raise TimeoutError(f"sealab serve on port {port} not ready after {timeout_s} s")
+    client.close()
+    raise TimeoutError(f"sealab serve on port {port} not ready after {timeout_s} s (last answer: {last}); "
+                       f"{output_tail(proc)}")
 
 
-def stop(proc: subprocess.Popen | None) -> None:
-    if proc is not None and proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+def stop(proc: subprocess.Popen | None) -> int | None:
+    """SIGTERM the server and wait for it (SIGKILL after 15 s); its exit status."""
+    if proc is None:
+        return None
+    return stop_process(proc, timeout_s=15.0)
+
+
+def writer_pid(shm: str) -> int:
+    """The pid of the control process writing segment ``shm``."""
+    seg = StateSegment.attach(shm)
+    try:
+        return int(seg.writer_pid)
+    finally:
+        seg.close()
+
+
+def descendants(pid: int) -> list[int]:
+    """The live descendants of ``pid`` (children, their children, ...)."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        p = todo.pop()
         try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            tasks = os.listdir(f"/proc/{p}/task")
+        except OSError:
+            continue
+        for task in tasks:
+            try:
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    kids = [int(c) for c in f.read().split()]
+            except OSError:
+                continue
+            out += kids
+            todo += kids
+    return out
 
 
-def kill_control_processes(shm: str) -> None:
-    """End any control process left on segment ``shm`` (after a SIGKILLed server)."""
-    out = subprocess.run(["pgrep", "-f", f"server.control_process --shm {shm} "], capture_output=True, text=True)
-    for pid in out.stdout.split():
+def _left_behind(shm: str, pids: list[int]) -> list[str]:
+    left = [f"process {p} ({_cmdline(p)})" for p in pids if pid_alive(p)]
+    if segment_exists(shm):
+        left.append(f"segment /dev/shm/{shm}")
+    return left
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()[:200]
+    except OSError:
+        return "?"
+
+
+def _kill(pids: list[int], shm: str) -> None:
+    for p in pids:
         with contextlib.suppress(ProcessLookupError):
-            os.kill(int(pid), signal.SIGTERM)
+            os.kill(p, signal.SIGKILL)
+    with contextlib.suppress(WaitTimeout):  # a kill is delivered, and an orphan reaped, a moment later
+        wait_until(lambda: not any(pid_alive(p) for p in pids), timeout_s=10)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(f"/dev/shm/{shm}")
 
 
 @contextlib.contextmanager
-def serve(*extra: str, recordings: str | None = None) -> Iterator[tuple[subprocess.Popen, httpx.Client, str, int]]:
-    shm = f"sealab-serve-{uuid.uuid4().hex[:8]}"
+def serve(*extra: str, recordings: str | None = None,
+          cleanup_timeout_s: float = 20.0) -> Iterator[tuple[subprocess.Popen, httpx.Client, str, int]]:
+    """``sealab serve`` on a fresh segment and port: yields (server process, client, segment
+    name, port).  On exit: see the module docstring (nothing may be left ``cleanup_timeout_s``
+    after the server stopped)."""
+    shm = test_segment_name("serve")
     port = free_port()
     proc = start_serve(shm, port, *extra, recordings=recordings)
+    keep_loop = "--keep-loop" in extra
+    loop_pid: int | None = None
+    client: httpx.Client | None = None
+    body_failed = True
     try:
-        client = wait_ready(port)
+        client = wait_ready(port, proc=proc)
+        loop_pid = writer_pid(shm)
         yield proc, client, shm, port
-        client.close()
+        body_failed = False
     finally:
-        stop(proc)
-        kill_control_processes(shm)
+        if client is not None:
+            client.close()
+        started = descendants(proc.pid) if proc.poll() is None else []
+        if loop_pid is not None and loop_pid not in started:
+            started.append(loop_pid)
+        loop_alive = loop_pid is not None and pid_alive(loop_pid)
+        rc = stop(proc)
+        _started.pop(port, None)
+        problems: list[str] = []
+        if rc not in (0, -signal.SIGKILL):  # a test may kill the server on purpose
+            problems.append(f"sealab serve exited with {rc} on SIGTERM")
+        if keep_loop and loop_alive:
+            if pid_alive(loop_pid):
+                # --keep-loop: the loop outlives the server; stop it as a user would, by SIGTERM
+                os.kill(loop_pid, signal.SIGTERM)
+            else:
+                problems.append(f"--keep-loop: the control process {loop_pid} ended with the server")
+        try:
+            wait_until(lambda: not _left_behind(shm, started), timeout_s=cleanup_timeout_s,
+                       what="the server's processes and segment gone", describe=lambda: _left_behind(shm, started))
+        except WaitTimeout as exc:
+            problems.append(str(exc))
+        left = _left_behind(shm, started)
+        if left:
+            _kill([p for p in started if pid_alive(p)], shm)
+        if problems and not body_failed:
+            raise AssertionError(f"sealab serve did not clean up after SIGTERM: {'; '.join(problems)}; "
+                                 f"(removed now: {left}); {output_tail(proc)}")

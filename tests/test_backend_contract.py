@@ -1,16 +1,24 @@
 """The backend contract, written once and run against every backend: the simulator, the
-emulated CAN device, and a real CAN channel when the environment names one.
+emulated CAN device, and the plain CAN backend as it runs on a real channel (``can-real``).
 
-Real channel: set ``SEALAB_CAN_INTERFACE`` and ``SEALAB_CAN_CHANNEL`` (optionally
-``SEALAB_CAN_BITRATE``, ``SEALAB_CAN_NODE``).  The suite then commands only zero torque on
-it.  With ``SEALAB_CAN_EMULATE=1`` it also starts an emulated device on that channel (e.g.
-``socketcan``/``vcan0``), to test a real driver stack without an actuator.
+``can-real`` is :class:`CanBackend` itself (not the emulated subclass), treated as real
+hardware: only zero torque is commanded and the applied torque is read from the device's
+Enabled flag.  Without a channel configured it runs on python-can's ``virtual`` interface, a
+real ``can.Bus(interface="virtual")`` on a private channel with an
+:class:`~hardware.emulated_device.EmulatedSeaDevice` on its other end, so it runs everywhere
+(CI included).
+
+Real channel (marked ``can_hw``): set ``SEALAB_CAN_INTERFACE`` and ``SEALAB_CAN_CHANNEL``
+(optionally ``SEALAB_CAN_BITRATE``, ``SEALAB_CAN_NODE``).  The suite then commands only zero
+torque on it.  With ``SEALAB_CAN_EMULATE=1`` it also starts an emulated device on that
+channel (e.g. ``socketcan``/``vcan0``), to test a real driver stack without an actuator.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -19,6 +27,8 @@ import pytest
 from control_core.params import SensorParams
 from hardware import Backend, BackendState, BackendStateError, Feedback, Status
 from hardware.sim import SimBackend
+
+from .waiting import wait_until
 
 
 @dataclass
@@ -53,36 +63,58 @@ def _make_emulated() -> Backend:
     return EmulatedCanBackend(feedback_timeout_s=1.0, watchdog_timeout_s=2.0)
 
 
+_REAL = bool(os.environ.get("SEALAB_CAN_INTERFACE") and os.environ.get("SEALAB_CAN_CHANNEL"))
+"""A real channel is configured: ``can-real`` runs there (marked ``can_hw``)."""
+
+
 def _real_kind() -> Iterator[Kind]:
+    """CanBackend on the configured channel, or on a private python-can virtual channel with
+    an emulated device attached on the other end."""
     from hardware.can_backend import CanBackend
 
-    interface = os.environ["SEALAB_CAN_INTERFACE"]
-    channel = os.environ["SEALAB_CAN_CHANNEL"]
-    bitrate = int(os.environ["SEALAB_CAN_BITRATE"]) if os.environ.get("SEALAB_CAN_BITRATE") else None
-    node = int(os.environ.get("SEALAB_CAN_NODE", "1"))
+    if _REAL:
+        interface = os.environ["SEALAB_CAN_INTERFACE"]
+        channel: str = os.environ["SEALAB_CAN_CHANNEL"]
+        bitrate = int(os.environ["SEALAB_CAN_BITRATE"]) if os.environ.get("SEALAB_CAN_BITRATE") else None
+        node = int(os.environ.get("SEALAB_CAN_NODE", "1"))
+        emulate = os.environ.get("SEALAB_CAN_EMULATE") == "1"
+    else:
+        interface, channel, bitrate, node, emulate = "virtual", f"contract-{uuid.uuid4().hex[:10]}", None, 1, True
     device = None
-    if os.environ.get("SEALAB_CAN_EMULATE") == "1":
+    if emulate:
         from hardware.emulated_device import EmulatedSeaDevice
 
         device = EmulatedSeaDevice(interface=interface, channel=channel, bitrate=bitrate or 1_000_000,
                                    node_id=node).start()
+    applied = _real_applied
+    if not _REAL:
+        assert device is not None
+
+        def applied(b: Backend) -> float:
+            # what the device applies, consistent with what a real driver reports (Enabled)
+            tau = device.applied_torque_Nm
+            if _real_applied(b) == 0.0:
+                assert tau == 0.0, f"the feedback says disabled, the device applies {tau} N·m"
+            return tau
+
     try:
+        # on the virtual bus the emulated device is the actuator: any torque may be commanded
         yield Kind(make=lambda: CanBackend(interface=interface, channel=channel, bitrate=bitrate, node_id=node,
                                            feedback_timeout_s=1.0, watchdog_timeout_s=2.0),
-                   simulated=False, applied_torque=_real_applied)
+                   simulated=not _REAL, applied_torque=applied)
+        if device is not None:  # whatever the test did, the closed backend left the device at zero torque
+            wait_until(lambda: device.applied_torque_Nm == 0.0, timeout_s=10, what="device at zero torque",
+                       describe=lambda: (device.state, device.applied_torque_Nm))
+            assert device.stats.watchdog_trips == 0
     finally:
         if device is not None:
             device.stop()
 
 
-_REAL = bool(os.environ.get("SEALAB_CAN_INTERFACE") and os.environ.get("SEALAB_CAN_CHANNEL"))
-
-
 @pytest.fixture(params=[
     "sim",
     "can-emulated",
-    pytest.param("can-real", marks=pytest.mark.skipif(not _REAL, reason="set SEALAB_CAN_INTERFACE and "
-                                                      "SEALAB_CAN_CHANNEL to run the contract on a CAN channel")),
+    pytest.param("can-real", marks=[pytest.mark.can_hw] if _REAL else []),
 ])
 def kind(request: pytest.FixtureRequest) -> Iterator[Kind]:
     if request.param == "sim":

@@ -1,6 +1,7 @@
 """Tests of the CAN backend and the emulated SEA device over python-can's real ``virtual``
 interface: handshake, the tick protocol, missing/stale frames, the device watchdog, faults,
-bus accounting, python-can configuration, and presets matching the simulator."""
+bus accounting, python-can configuration, simulator resets, and presets run by the real
+control loop over the emulated bus matching the simulator."""
 
 from __future__ import annotations
 
@@ -8,12 +9,12 @@ import math
 import time
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
 
-from control_core.controllers import ControlStack
-from control_core.metrics import compute_metrics
+from control_core.controllers import MODE_CODES
 from control_core.scenario import get_preset, simulate
 from hardware import (
     BackendInitError,
@@ -30,32 +31,27 @@ from hardware.can_protocol import (
     DEVICE_ENABLED,
     DeviceState,
     FaultCode,
-    TorqueCommand,
-    decode_command,
-    encode_command,
     frame_bits,
 )
 from hardware.emulated_device import EmulatedSeaDevice
 from hardware.sim import SimBackend
+from server.control_process import ControlLoop
+from server.layout import ACK_OK
+from server.records import metrics_from_records
+from server.shm import StateSegment
+
+from .loop_helpers import test_segment_name
+from .waiting import wait_until
 
 # Tests of behaviour, not of real-time timing: deadlines long enough that a loaded test machine
 # neither misses a frame nor trips the device watchdog (the tests that want those set their own).
 SLOW_OK = 1.0  # s, feedback deadline
 CALM_WATCHDOG = 2.0  # s, device watchdog
+MISS_WAIT = 0.3  # s, feedback deadline of tests that lose answers on purpose (each loss waits it)
 
 
 def _channel() -> str:
     return f"test-{uuid.uuid4().hex[:10]}"
-
-
-def _wait_for(pred, timeout_s: float = 2.0) -> bool:
-    """Poll ``pred`` until true or ``timeout_s`` passes (a bounded wait, not a timing assert)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.001)
-    return pred()
 
 
 @pytest.fixture
@@ -143,7 +139,7 @@ def test_stale_feedback_is_counted_and_skipped(emulated: EmulatedCanBackend) -> 
 
 def test_one_missing_frame_raises_timeout_and_keeps_state() -> None:
     """test that one lost answer raises BackendTimeoutError, counts a miss, and the next tick recovers."""
-    with EmulatedCanBackend(feedback_timeout_s=0.1, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
+    with EmulatedCanBackend(feedback_timeout_s=MISS_WAIT, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         b.read()
         b.device.drop_feedback(1)
         b.write(0.1)
@@ -165,7 +161,7 @@ def test_one_missing_frame_raises_timeout_and_keeps_state() -> None:
 
 def test_lost_feedback_burst_latches_the_fault_and_stops_safely() -> None:
     """test that max_missed answers lost in a row raise BackendIOError, fault and safe-stop the device."""
-    with EmulatedCanBackend(feedback_timeout_s=0.1, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False,
+    with EmulatedCanBackend(feedback_timeout_s=MISS_WAIT, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False,
                             max_missed=3) as b:
         b.read()
         b.write(1.0)
@@ -197,7 +193,8 @@ def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
         b.read()
         b.write(2.0)
         assert b.read().status & DEVICE_ENABLED
-        assert _wait_for(lambda: b.device.state is DeviceState.FAULT)  # no command for > 20 ms
+        wait_until(lambda: b.device.state is DeviceState.FAULT, timeout_s=10,  # no command for > 20 ms
+                   what="the device watchdog tripped", describe=lambda: (b.device.state, b.device.stats))
         assert b.device.applied_torque_Nm == 0.0 and b.device.fault_code is FaultCode.WATCHDOG
         assert b.device.stats.watchdog_trips == 1
         b.write(2.0)  # refused by the faulted device: answered with Fault + Watchdog
@@ -212,13 +209,23 @@ def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
         assert b.read().status & DEVICE_ENABLED
 
 
-def test_device_stays_safe_while_disabled_without_commands(emulated: EmulatedCanBackend) -> None:
-    """test that a safe-stopped (disabled) device does not trip its watchdog when commands stop."""
-    emulated.read()
-    emulated.safe_stop()
-    emulated.read()
-    time.sleep(0.05)
-    assert emulated.device.state is DeviceState.DISABLED and emulated.device.stats.watchdog_trips == 0
+def test_device_stays_safe_while_disabled_without_commands() -> None:
+    """test that a safe-stopped (disabled) device does not trip its watchdog when commands stop, while an enabled one does."""
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, watchdog_timeout_s=0.1) as b:
+        b.read()
+        b.write(0.5)
+        b.read()
+        b.safe_stop()
+        b.read()
+        assert b.device.state is DeviceState.DISABLED and b.device.applied_torque_Nm == 0.0
+        time.sleep(0.5)  # five watchdog periods without a command (the point of the test, not a sync)
+        assert b.device.state is DeviceState.DISABLED and b.device.stats.watchdog_trips == 0
+        b.resume()
+        b.read()
+        b.write(0.5)
+        b.read()  # enabled: now the same silence trips the watchdog
+        wait_until(lambda: b.device.stats.watchdog_trips == 1, timeout_s=10, what="the watchdog tripped",
+                   describe=lambda: (b.device.state, b.device.stats))
 
 
 def test_estop_faults_the_backend(emulated: EmulatedCanBackend) -> None:
@@ -296,9 +303,14 @@ def test_a_late_device_thread_answers_in_model_time_and_a_late_loop_still_gets_i
     with EmulatedCanBackend(feedback_timeout_s=0.6e-3, watchdog_timeout_s=CALM_WATCHDOG) as b:
         b.read()
         for _ in range(5):
+            sent = len(b.device.stats.reply_delays_s)  # appended once the answer is on the bus
             with b.device._lock:  # the device thread cannot answer while this is held
                 b.write(0.0)
                 time.sleep(0.003)  # and the loop comes 2.4 ms past its deadline
+            # the device catches up before the loop reads (whether it catches up within the
+            # read's own grace wait depends on the machine's load: not what is tested here)
+            wait_until(lambda: len(b.device.stats.reply_delays_s) > sent, timeout_s=10, what="the late answer sent",
+                       describe=lambda: b.device.stats)
             b.read()
         assert b.stats.missed == 0 and b.stats.feedback_ok >= 5
         assert b.device.stats.late_answers >= 5 and b.device.stats.max_lag_s > 1e-3
@@ -419,55 +431,107 @@ def test_device_exposes_the_simulator_controls(emulated: EmulatedCanBackend) -> 
 # -- presets over the emulated bus ---------------------------------------------------------
 
 
-def _closed_loop_over_can(name: str, duration_s: float) -> dict[str, float]:
-    """The preset ``name`` run as the control process runs it, but over the emulated CAN bus."""
+@pytest.mark.parametrize("hold_device", [False, True], ids=["answered-before-reset", "answered-after-reset"])
+def test_first_read_after_a_reset_is_the_reset_state_like_the_simulator(hold_device: bool) -> None:
+    """test that write, device.reset_state, read (the loop's order when a preset or sim reset applies) returns the reset state itself, as SimBackend does, whether the device answered the command before or after the reset."""
+    sim = SimBackend().open()
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
+        for _ in range(50):
+            b.read()
+            sim.read()
+            b.write(0.5)
+            sim.write(0.5)
+        b.read()
+        sim.read()
+        n = b.device.stats.commands
+        if hold_device:
+            with b.device._lock:  # the device thread cannot handle the command before the reset
+                b.write(0.5)
+                b.device.reset_state(0.2)
+        else:
+            b.write(0.5)
+            wait_until(lambda: b.device.stats.commands > n, timeout_s=10, what="the device handled the command")
+            b.device.reset_state(0.2)
+        sim.write(0.5)
+        sim.reset_state(0.2)
+        fb, ref = b.read(), sim.read()
+        assert fb.q_true_rad == 0.2
+        assert (fb.q_rad, fb.theta_rad, fb.q_true_rad, fb.theta_true_rad) == \
+               (ref.q_rad, ref.theta_rad, ref.q_true_rad, ref.theta_true_rad)
+        # (the device steps its clock when it handles a command, the simulator when it is
+        # read: after a reset the clocks may differ by the tick of the discarded answer)
+        t0, t0_ref = fb.t_s, ref.t_s
+        for _ in range(20):  # and the runs go on together
+            b.write(0.5)
+            sim.write(0.5)
+            fb, ref = b.read(), sim.read()
+            assert (fb.q_rad, fb.theta_rad, fb.q_true_rad) == (ref.q_rad, ref.theta_rad, ref.q_true_rad)
+            assert fb.t_s - t0 == pytest.approx(ref.t_s - t0_ref, abs=1e-12)
+    sim.close()
+
+
+def test_reset_before_the_first_read_replaces_the_initial_sample() -> None:
+    """test that a reset right after open() makes the first read return the reset state, not the handshake's Initial sample."""
+    with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
+        b.device.reset_state(0.3)
+        assert b.read().q_true_rad == 0.3
+
+
+def _preset_over_can_through_the_loop(name: str, duration_s: float) -> tuple[dict[str, float], dict[str, Any]]:
+    """Run preset ``name`` for ``duration_s`` with the real ControlLoop (ticked by hand, faster
+    than real time) over the emulated CAN backend; return its metrics (from the ring, as
+    ``sealab serve`` computes them) and counters."""
     scn = get_preset(name)
-    assert not scn.rho_schedule
-    cfg = scn.controller
-    n = int(round(duration_s / cfg.dt_s))
-    stack = ControlStack(cfg)
-    stack.set_reference(scn.build_reference(), kind=scn.mode, blend=False)
-    stack.set_mode(scn.mode)
-    t, err, tau, sat, resp = (np.zeros(n) for _ in range(5))
-    lim = scn.plant.tau_max_Nm
-    with EmulatedCanBackend(plant=scn.plant, environment=scn.environment, q0_rad=scn.q0_rad, sensors=cfg.sensors,
-                            tick_rate_hz=cfg.tick_rate_hz, feedback_timeout_s=SLOW_OK,
-                            watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
-        for d in scn.build_disturbances().items:
-            b.device.inject(d, relative=False)
-        for i in range(n):
-            fb = b.read()
-            ti = i * cfg.dt_s
-            u = stack.step(ti, fb.q_rad, fb.theta_rad)
-            b.write(u)
-            y = fb.q_true_rad if scn.mode == "position" else fb.tau_s_true_Nm
-            t[i], resp[i], err[i] = ti, y, stack.out.ref[0] - y
-            sent = decode_command(encode_command(TorqueCommand(torque_Nm=u, seq=0))).torque_Nm
-            tau[i] = min(max(sent, -lim), lim)  # what the plant applies
-            sat[i] = stack.out.saturated
-        assert b.stats.missed == 0
-    return compute_metrics(t, err, tau, sat.astype(bool), fs_hz=cfg.tick_rate_hz, window_s=scn.metrics_window(),
-                           step=scn.step_info(), response=resp)
+    b = EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False)
+    seg = StateSegment.create(test_segment_name("unit"))
+    try:
+        b.open()
+        lp = ControlLoop(b, seg)
+        for _ in range(100):  # idle first: the link sags, the preset's reset puts it back
+            lp.tick()
+        v = seg.send_command({"op": "preset", "name": name, "settings": {"duration_s": duration_s}})
+        lp.tick()
+        status, msg = seg.wait_applied(v, timeout_s=10)
+        assert status == ACK_OK, msg
+        n = int(round(duration_s * scn.controller.tick_rate_hz))
+        for _ in range(n - 1):
+            lp.tick()
+        recs = seg.window(n)
+        assert recs["seq"][0] == lp.preset["seq0"] and np.all(recs["mode"] == MODE_CODES[scn.mode])
+        assert recs["q_true_rad"][0] == scn.q0_rad  # the reset reached the first sample
+        counters = {"fault": lp.fault, "loop_missed": lp.missed_feedback, "can_missed": b.stats.missed,
+                    "feedback_ok": b.stats.feedback_ok}
+    finally:
+        try:
+            b.close()
+        finally:
+            seg.close(unlink=True)
+    return metrics_from_records(recs, scn), counters
 
 
-# Tolerances: the loops differ only in the torque's 0.5 mN·m quantisation on the wire (with
-# torques on that grid they agree bit for bit, see test_emulated_feedback_equals_the_simulator_
-# tick_for_tick).  A ±0.25 mN·m error in a switching (sgn) controller reorders individual
-# switches, so the chattering decorrelates while its statistics do not: observed differences
-# are ≤ 2 % on RMS/total-variation/peak figures and ≤ 3 % on the max error (one sample).
-RELATIVE_TOL = {"rms_error": 0.05, "max_error": 0.10, "rms_error_quiet": 0.05, "hf_torque_rms": 0.05,
-                "torque_tv": 0.05, "peak_torque": 0.05}
+# Tolerances: over the bus the loop differs from `sealab sim` only in the torque's 0.5 mN·m
+# quantisation on the wire (with torques on that grid they agree bit for bit, see
+# test_emulated_feedback_equals_the_simulator_tick_for_tick).  A ±0.25 mN·m error in a
+# switching (sgn) controller reorders individual switches, so the chattering decorrelates
+# while its statistics do not.  The runs are deterministic (the device steps once per
+# command); observed (fig4b / fig6a, identical in every run, with and without coverage):
+# rms_error 1.74 / 0.17 %, max_error (one sample) 3.01 / 0.18 %, hf_torque_rms 1.36 / 0.18 %,
+# torque_tv 0.17 / 0.19 %, peak_torque 0.22 / 0.01 %.
+RELATIVE_TOL = {"rms_error": 0.025, "max_error": 0.04, "rms_error_quiet": 0.025, "hf_torque_rms": 0.02,
+                "torque_tv": 0.01, "peak_torque": 0.01}
 
 
 @pytest.mark.parametrize("name", ["fig4b", "fig6a"])
 def test_presets_over_emulated_can_match_the_simulator(name: str) -> None:
-    """test that a preset run over the emulated CAN device reaches the simulator's metrics."""
+    """test that a preset run by the real control loop over the emulated CAN device reaches the simulator's metrics, with no frame missing."""
     duration_s = 4.0
     ref = simulate(get_preset(name), duration_s=duration_s).metrics()
-    got = _closed_loop_over_can(name, duration_s)
+    got, counters = _preset_over_can_through_the_loop(name, duration_s)
+    assert counters["fault"] == 0 and counters["loop_missed"] == 0 and counters["can_missed"] == 0, counters
+    assert counters["feedback_ok"] >= duration_s * 2000, counters
     for key, tol in RELATIVE_TOL.items():
         if math.isnan(ref[key]):
             assert math.isnan(got[key]), key
         else:
             assert got[key] == pytest.approx(ref[key], rel=tol), key
-    assert got["saturated_fraction"] == pytest.approx(ref["saturated_fraction"], abs=0.01)
+    assert got["saturated_fraction"] == ref["saturated_fraction"] == 0.0

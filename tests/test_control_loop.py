@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import uuid
 
 import numpy as np
 import pytest
@@ -16,10 +15,12 @@ from server.layout import ACK_OK
 from server.records import metrics_from_records
 from server.shm import StateSegment
 
+from .loop_helpers import test_segment_name
+
 
 @pytest.fixture
 def loop():
-    seg = StateSegment.create(f"sealab-unit-{uuid.uuid4().hex[:8]}")
+    seg = StateSegment.create(test_segment_name("unit"))
     backend = SimBackend()
     backend.open()
     lp = ControlLoop(backend, seg)
@@ -160,7 +161,7 @@ class _DyingEncoder(SimBackend):
 
 def test_non_finite_reading_latches_sensor_fault():
     """test that a NaN encoder reading latches SENSOR_NONFINITE and stops safely"""
-    seg = StateSegment.create(f"sealab-unit-{uuid.uuid4().hex[:8]}")
+    seg = StateSegment.create(test_segment_name("unit"))
     b = _DyingEncoder(300)
     b.open()
     try:
@@ -189,7 +190,7 @@ def test_switching_modes_is_bumpless(loop):
 
 def test_sim_backend_runs_at_other_tick_rates():
     """test that the simulator backend in the loop at 1 kHz reproduces simulate() at 1 kHz"""
-    seg = StateSegment.create(f"sealab-unit-{uuid.uuid4().hex[:8]}", tick_rate_hz=1000.0)
+    seg = StateSegment.create(test_segment_name("unit"), tick_rate_hz=1000.0)
     b = SimBackend(tick_rate_hz=1000.0)
     b.open()
     try:

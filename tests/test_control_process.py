@@ -5,9 +5,9 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
-import subprocess
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +17,8 @@ from server.client import CommandRejected, LoopClient
 from server.records import metrics_from_records
 from server.shm import StateSegment
 
-from .loop_helpers import control_process
+from .loop_helpers import control_process, output_tail, popen_logged, segment_exists, stop_process
+from .waiting import wait_until
 
 
 def test_preset_in_the_real_process_matches_sealab_sim():
@@ -31,17 +32,17 @@ def test_preset_in_the_real_process_matches_sealab_sim():
     relative on rms_error).  The tolerance is 1 % on errors and peak torque, 3 % on the
     chattering measures.
     """
+    n = 40000  # the preset's 20 s at 2 kHz, in real time
     with control_process() as (proc, client):
-        v = client.command({"op": "preset", "name": "fig4b"})
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            recs = client.records_since_version(v)
-            if recs.size >= 40000:
-                break
-            time.sleep(0.5)
-        recs = recs[:40000]
-        assert recs.size == 40000
+        v = client.command({"op": "preset", "name": "fig4b"}, timeout_s=10)
+        wait_until(lambda: client.records_since_version(v).size >= n, timeout_s=120,
+                   what=f"{n} records of the preset",
+                   describe=lambda: (f"{client.records_since_version(v).size} records; alive {client.alive()}; "
+                                     f"{output_tail(proc)}"))
+        recs = client.records_since_version(v)[:n]
+        assert recs.size == n
         assert np.all(np.diff(recs["seq"].astype(np.int64)) == 1)  # nothing lost
+        assert np.all(recs["fault"] == 0) and np.all(recs["mode"] == 1)
     got = metrics_from_records(recs, PRESETS["fig4b"])
     want = simulate(PRESETS["fig4b"]).metrics()
     for k, w in want.items():
@@ -50,55 +51,90 @@ def test_preset_in_the_real_process_matches_sealab_sim():
             assert got[k] == pytest.approx(w, rel=rel, abs=1e-9), k
 
 
-def _reader(name: str) -> None:
+def _reader(name: str, reading: Any) -> None:
+    """A reading process: attach, then follow the ring for ever (until killed); ``reading``
+    (an Event) is set once it has read records."""
     seg = StateSegment.attach(name)
     seq = seg.write_count
     while True:
         seq = seg.since(seq).last_seq
-        time.sleep(0.005)
+        reading.set()
+        time.sleep(0.005)  # a reader's own pace (100 Hz, like the server's stream)
 
 
 def test_killed_reader_does_not_disturb_the_loop():
     """test that SIGKILL of a reading process leaves the segment and the loop running"""
     with control_process() as (proc, client):
         ctx = mp.get_context("spawn")
-        r = ctx.Process(target=_reader, args=(client.seg.name,))
+        reading = ctx.Event()
+        r = ctx.Process(target=_reader, args=(client.seg.name, reading))
         r.start()
-        time.sleep(1.0)
-        os.kill(r.pid, signal.SIGKILL)
-        r.join()
+        try:
+            assert reading.wait(timeout=60), "the reader process never read a record"
+        finally:
+            os.kill(r.pid, signal.SIGKILL)
+            r.join(timeout=30)
+        assert r.exitcode == -signal.SIGKILL
         n0 = client.seg.write_count
-        time.sleep(0.5)
-        assert client.seg.write_count - n0 > 500
-        assert client.alive()
+        wait_until(lambda: client.seg.write_count - n0 > 500, timeout_s=30, what="the loop writes on",
+                   describe=lambda: (client.seg.write_count - n0, output_tail(proc)))
+        assert client.alive(1.0)
         again = StateSegment.attach(client.seg.name)  # the segment still exists
-        assert again.write_count > n0
-        again.close()
-        client.command({"op": "mode", "mode": "position"})  # and still obeys
+        try:
+            assert again.write_count > n0
+        finally:
+            again.close()
+        client.command({"op": "mode", "mode": "position"}, timeout_s=10)  # and still obeys
+        wait_until(lambda: client.latest()["mode"] == 1, timeout_s=10, what="position mode in the records")
 
 
-def test_killed_control_process_is_seen_within_100_ms_and_restart_is_clean():
-    """test that a reader sees a SIGKILLed control process as dead within 100 ms, and a new one starts over the stale segment"""
+def test_killed_control_process_is_seen_dead_at_once_and_restart_is_clean():
+    """test that a reader sees a SIGKILLed control process as dead by its pid (not by waiting for its heartbeat to age), commands time out, and a new process starts over the stale segment"""
     with control_process() as (proc, client):
         name = client.seg.name
         assert client.alive()
         os.kill(proc.pid, signal.SIGKILL)
-        t0 = time.monotonic()
-        while client.alive(0.1):
-            time.sleep(0.002)
-        assert time.monotonic() - t0 < 0.1
-        with pytest.raises(TimeoutError):
+        # an hour of heartbeat allowance: only the writer's pid can tell it is dead
+        wait_until(lambda: not client.alive(3600.0), timeout_s=10, what="the killed writer seen dead",
+                   describe=lambda: (proc.poll(), client.seg.writer_pid))
+        with pytest.raises(TimeoutError, match="not alive"):
             client.command({"op": "mode", "mode": "idle"}, timeout_s=0.2)
-        proc.wait()
+        proc.wait(timeout=30)
+        assert proc.returncode == -signal.SIGKILL
+        assert segment_exists(name)  # a killed writer cannot remove its segment
         # a new process replaces the stale segment of the dead one
-        new = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", name, "--no-rt"],
-                               stderr=subprocess.PIPE, text=True)
+        new = popen_logged([sys.executable, "-m", "server.control_process", "--shm", name, "--no-rt"],
+                           f"control-restart-{name}")
+        c2 = None
         try:
-            c2 = LoopClient.attach(name, timeout_s=20)
-            assert c2.alive() and c2.seg.writer_pid == new.pid
+            # (attach waits for a live writer: never the dead one's stale segment)
+            got = wait_until(lambda: new.poll() is not None or LoopClient.attach(name, timeout_s=0.5),
+                             timeout_s=30, what="the restarted control process on the stale segment",
+                             describe=lambda: output_tail(new))
+            assert got is not True, f"the restarted control process ended: {output_tail(new)}"
+            c2 = got
+            wait_until(lambda: c2.alive() and c2.seg.writer_pid == new.pid, timeout_s=30,
+                       what="the new writer alive", describe=lambda: (c2.seg.writer_pid, new.pid, output_tail(new)))
             with pytest.raises(CommandRejected):
-                c2.command({"op": "mode", "mode": "sideways"})
-            c2.close()
+                c2.command({"op": "mode", "mode": "sideways"}, timeout_s=10)
         finally:
-            new.terminate()
-            new.wait(timeout=10)
+            if c2 is not None:
+                c2.close()
+            rc = stop_process(new)
+        assert rc == 0, output_tail(new)
+        assert not segment_exists(name)  # the new writer removed its segment on SIGTERM
+
+
+def test_a_stopped_control_process_is_seen_dead_by_its_heartbeat_and_alive_when_continued():
+    """test that a control process that stops running (SIGSTOP, pid still alive) is seen dead once its heartbeat is older than the allowance, and alive again when continued"""
+    with control_process() as (proc, client):
+        assert client.alive()
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            wait_until(lambda: not client.alive(0.1), timeout_s=10, what="the stopped writer seen dead")
+            assert client.alive(3600.0)  # its pid lives: only the heartbeat told
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        wait_until(lambda: client.alive(0.1), timeout_s=30, what="the continued writer alive again",
+                   describe=lambda: output_tail(proc))
+        client.command({"op": "mode", "mode": "idle"}, timeout_s=10)

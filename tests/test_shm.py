@@ -10,7 +10,6 @@ import subprocess
 import sys
 import textwrap
 import time
-import uuid
 from collections.abc import Iterator
 from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
@@ -39,6 +38,8 @@ from server.shm import (
     ShmError,
     StateSegment,
 )
+
+from .leakcheck_plugin import test_segment_name
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -110,7 +111,7 @@ def _remove(name: str) -> None:
 
 @pytest.fixture
 def name() -> Iterator[str]:
-    seg_name = f"sealab-test-{uuid.uuid4().hex[:12]}"
+    seg_name = test_segment_name("shm")
     yield seg_name
     _remove(seg_name)
 
