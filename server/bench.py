@@ -179,7 +179,7 @@ def bench_loop(args: Any) -> dict[str, Any]:
 
     reason = cyclictest_half()
     proc = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", name, "--cpu", str(cpu),
-                             "--duration", str(seconds + 60)], stderr=subprocess.PIPE, text=True)
+                             "--duration", str(seconds + 60)])  # its start-up line and errors: on our stderr
     out: dict[str, Any] = {}
     try:
         client = LoopClient.attach(name, timeout_s=20)

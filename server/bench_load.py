@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -102,24 +102,32 @@ def bench_load(args: Any) -> dict[str, Any]:
     clients = int(getattr(args, "clients", 20))
     rps = float(getattr(args, "rps", 200.0))
     shm = f"sealab-load-{uuid.uuid4().hex[:8]}"
-    port = 18000 + os.getpid() % 1000
+    with socket.socket() as sk:  # a free port: never talk to another server by mistake
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
     rec_dir = tempfile.mkdtemp(prefix="sealab-load-")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--shm", shm,
-                             "--no-viser", "--recordings", rec_dir], stderr=subprocess.DEVNULL)
+                             "--no-viser", "--recordings", rec_dir])  # its warnings and errors: on our stderr
     out: dict[str, Any] = {"seconds": seconds, "clients": clients, "rps_target": rps}
     # the clients stand in for other machines: keep their CPU work off the loop's CPU
     out["clients_on_cpus"] = keep_off_cpus({default_loop_cpu()})
     try:
         api = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
         for _ in range(300):
+            if proc.poll() is not None:
+                raise RuntimeError(f"sealab serve exited with {proc.returncode} before answering")
             try:
                 if api.get("/api/status").status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
             time.sleep(0.1)
-        api.post("/api/presets/fig4b")
-        api.post("/api/recordings/start", json={"name": "load"})
+        else:
+            raise RuntimeError(f"sealab serve did not answer on port {port} within 30 s")
+        for path, body in (("/api/presets/fig4b", None), ("/api/recordings/start", {"name": "load"})):
+            r = api.post(path, json=body)
+            if r.status_code != 200:
+                raise RuntimeError(f"POST {path}: {r.status_code} {r.text[:300]}")
         seg = StateSegment.attach(shm)
         loop_pid = int(seg.writer_pid)
         mem = {"server": [_rss_mb(proc.pid)], "loop": [_rss_mb(loop_pid)]}

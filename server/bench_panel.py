@@ -37,6 +37,7 @@ import argparse
 import json
 import struct
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -231,7 +232,8 @@ def bench_panel(args: Any) -> dict[str, Any]:
     seconds = float(getattr(args, "seconds", 30.0) or 30.0)
     phase = max(5.0, seconds / 3)
     out: dict[str, Any] = {"phase_s": phase}
-    with h.sealab_server() as srv:
+    with tempfile.TemporaryDirectory(prefix="sealab-bench-panel-") as logs, \
+            h.sealab_server(log_dir=Path(logs)) as srv:  # its log and recordings, removed after
         # the browsers stand in for the users' computers: keep their rendering (software
         # WebGL/canvas here) off the loop's CPU; what they ask of the server is unchanged
         from server.rt import default_loop_cpu, keep_off_cpus

@@ -23,6 +23,7 @@ import argparse
 import ctypes
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -197,15 +198,28 @@ def _fill(seg: StateSegment, data: np.ndarray, n: int) -> None:
         seg.commit()
 
 
+def say(line: str) -> None:
+    """A progress line, on stderr (stdout carries the figures, one JSON object with --json)."""
+    print(line, file=sys.stderr, flush=True)
+
+
 def bench_recorder(args: Any) -> dict[str, float]:
-    """Measure and print the recorder's figures (see the module docstring); return them."""
+    """Measure the recorder's figures (see the module docstring), saying each on stderr;
+    return them. Its files live in a temporary folder, removed however the bench ends."""
+    seconds = float(getattr(args, "seconds", 5.0))
+    tmpdir = Path(tempfile.mkdtemp(prefix="sealab-bench-rec-"))
+    try:
+        return _bench_recorder(seconds, tmpdir)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def _bench_recorder(seconds: float, tmpdir: Path) -> dict[str, float]:
     from server.mcap_io import RecordingWriter, load_recording, recover
     from server.recorder import Recorder, RecorderProcess
 
-    seconds = float(getattr(args, "seconds", 5.0))
     out: dict[str, float] = {}
     data = realistic_records()
-    tmpdir = Path(tempfile.mkdtemp(prefix="sealab-bench-rec-"))
     tag = f"{os.getpid()}"
 
     # 1. bytes per sample, live 2 kHz, subprocess recorder
@@ -235,10 +249,10 @@ def bench_recorder(args: Any) -> dict[str, float]:
         wr.flush(fsync=False)
     wr.finish({})
     out["records_channel_bytes_per_sample"] = only.stat().st_size / max(1, len(recs))
-    print(f"live 2 kHz recording       {out['bytes_per_sample']:7.1f} B/sample  "
-          f"({int(out['live_samples'])} samples, {int(out['live_drops'])} drops, "
-          f"max lag {lag_max} records)")
-    print(f"  lossless channel alone   {out['records_channel_bytes_per_sample']:7.1f} B/sample")
+    say(f"live 2 kHz recording       {out['bytes_per_sample']:7.1f} B/sample  "
+        f"({int(out['live_samples'])} samples, {int(out['live_drops'])} drops, "
+        f"max lag {lag_max} records)")
+    say(f"  lossless channel alone   {out['records_channel_bytes_per_sample']:7.1f} B/sample")
 
     # 2. drain of a full ring backlog, in-process recorder
     name = f"sealab-brec-b-{tag}"
@@ -258,8 +272,8 @@ def bench_recorder(args: Any) -> dict[str, float]:
         seg.close()
     out["drain_samples_per_s"] = n / t_drain
     out["backlog_bytes_per_sample"] = path.stat().st_size / n
-    print(f"drain of a {n}-record backlog: {t_drain:.3f} s = "
-          f"{out['drain_samples_per_s']:,.0f} samples/s ({final['drops']} drops)")
+    say(f"drain of a {n}-record backlog: {t_drain:.3f} s = "
+        f"{out['drain_samples_per_s']:,.0f} samples/s ({final['drops']} drops)")
 
     # 3. kill -9 of the recording process
     losses = []
@@ -281,11 +295,8 @@ def bench_recorder(args: Any) -> dict[str, float]:
         lost_s = (written - 1 - res["last_seq"]) / 2000.0
         losses.append(lost_s)
     out["kill9_loss_s_max"] = max(losses)
-    print("kill -9 loss               " + ", ".join(f"{x * 1e3:.0f} ms" for x in losses)
-          + f"  (max {out['kill9_loss_s_max'] * 1e3:.0f} ms)")
-    for p in tmpdir.iterdir():
-        p.unlink()
-    tmpdir.rmdir()
+    say("kill -9 loss               " + ", ".join(f"{x * 1e3:.0f} ms" for x in losses)
+        + f"  (max {out['kill9_loss_s_max'] * 1e3:.0f} ms)")
     return out
 
 
@@ -298,9 +309,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    figures = bench_recorder(args)
-    if args.json:
-        print(json.dumps(figures))
+    from server.cli import print_figures
+
+    print_figures(bench_recorder(args), as_json=args.json)
     return 0
 
 

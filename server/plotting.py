@@ -60,8 +60,8 @@ def plot_run(signals: Mapping[str, np.ndarray], *, mode: str, title: str, path: 
     ax.set_xlabel("time [s]")
     for a in axes:
         a.grid(True, alpha=0.3)
-        if window_s is not None:
-            a.axvspan(window_s[0], min(window_s[1], t[-1]), color="orange", alpha=0.12, lw=0)
+        if window_s is not None and window_s[0] < t[-1] and window_s[1] > t[0]:  # inside the run only
+            a.axvspan(max(window_s[0], t[0]), min(window_s[1], t[-1]), color="orange", alpha=0.12, lw=0)
     text = title
     if metrics:
         text += "\n" + "  ".join(f"{k}={v:.4g}" for k, v in metrics.items() if v == v)

@@ -46,6 +46,7 @@ from server.records import signals_from_records
 
 __all__ = [
     "ESTIMATE_MAP",
+    "TITLE_METRICS",
     "experiment_signals",
     "plot_report",
     "records_from_sim",
@@ -237,6 +238,11 @@ def report(path: str | os.PathLike[str], *, t_start_s: float = 1.0) -> dict[str,
     }
 
 
+TITLE_METRICS = ("rms_error", "hf_torque_rms", "peak_torque", "overshoot", "settling_time")
+"""The metrics :func:`plot_report` prints under the title (all of them overflow the figure's
+width); those of ``sealab sim --plot`` and, for a step, overshoot and settling time."""
+
+
 def plot_report(path: str | os.PathLike[str], out_png: str | os.PathLike[str], *,
                 t_start_s: float = 1.0) -> Path:
     """Draw the paper-style figure of the recording ``path`` to ``out_png``; return its path.
@@ -251,8 +257,9 @@ def plot_report(path: str | os.PathLike[str], out_png: str | os.PathLike[str], *
     title = f"{res['name'] or Path(path).stem} ({ex['mode']})"
     if not ex["true_signals"]:
         title += f"  [response: measured {ex['response']}]"
+    shown = {k: res["metrics"][k] for k in TITLE_METRICS if k in res["metrics"]}
     return plot_run(ex["signals"], mode=ex["mode"], title=title, path=out_png,
-                    window_s=ex["window_s"], metrics=res["metrics"])
+                    window_s=ex["window_s"], metrics=shown)
 
 
 # ---------------------------------------------------------------------- simulated records

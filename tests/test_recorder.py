@@ -8,7 +8,6 @@ import json
 import math
 import os
 import signal
-import time
 import uuid
 from pathlib import Path
 
@@ -37,6 +36,8 @@ from server.mcap_io import (
 )
 from server.recorder import Recorder, RecorderError, RecorderProcess
 from server.shm import SegmentNotFound, StateSegment
+
+from .waiting import wait_until
 
 
 def _name() -> str:
@@ -299,8 +300,14 @@ def test_subprocess_recorder_reports_missing_segment(tmp_path: Path) -> None:
         rp.start()
 
 
-def test_recover_after_kill_keeps_all_but_the_last_half_second(tmp_path: Path) -> None:
-    """test that recover() of a SIGKILLed recorder is a valid indexed file missing ≤ 0.5 s at the end."""
+def test_recover_after_kill_keeps_everything_flushed(tmp_path: Path) -> None:
+    """test that recover() of a SIGKILLed recorder is a valid indexed file holding, exactly,
+    every record (and event) the recorder had flushed before the kill.
+
+    How much a kill loses (≤ 0.5 s: the flush interval plus a poll) depends on the machine's
+    speed; ``sealab bench recorder`` measures it (kill9_loss_s_max).  What holds however slow
+    the machine: a flush that ends after a status reported ``samples``/``last_seq`` wrote
+    those records (one thread adds records, then flushes, then updates ``bytes``)."""
     base = _deterministic_records(4000)
     path = tmp_path / "crash.mcap"
     with ReplayWriter(_name(), base, rate=2000.0, loop=True) as w:
@@ -308,7 +315,11 @@ def test_recover_after_kill_keeps_all_but_the_last_half_second(tmp_path: Path) -
         rp.start()
         w.go()
         rp.log_event("annotation", {"text": "before the crash"})
-        time.sleep(3.0)
+        # record ≥ 1.5 s (several flushes) before the crash, however slow the machine
+        seen = wait_until(lambda: (st := rp.status())["samples"] >= 3000 and st, timeout_s=60,
+                          what="3000 samples recorded", describe=rp.status)
+        wait_until(lambda: rp.status()["bytes"] > seen["bytes"], timeout_s=30, what="the next flush",
+                   describe=rp.status)
         reader = StateSegment.attach(w.name)
         try:
             rp.kill()
@@ -326,8 +337,8 @@ def test_recover_after_kill_keeps_all_but_the_last_half_second(tmp_path: Path) -
     records, events, metadata = read_recording(out)
     first, last = int(records["seq"][0]), int(records["seq"][-1])
     assert records["seq"].tolist() == list(range(first, last + 1))  # contiguous
-    assert written - 1 - last <= 1000  # lost at most 0.5 s at 2 kHz
-    assert len(records) >= 3 * 2000 * 0.5  # and it did record for a while
+    assert seen["last_seq"] <= last < written  # all that was flushed, nothing never written
+    assert first == seen["first_seq"] and len(records) >= 3000
     want = base[records["seq"] % len(base)]
     want["seq"] = records["seq"]
     _assert_same_records(records, want)

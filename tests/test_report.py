@@ -14,8 +14,17 @@ from control_core.metrics import METRIC_NAMES, STEP_METRIC_NAMES, compute_metric
 from control_core.scenario import PRESETS, SimResult, simulate
 from server.bench_recorder import ReplayWriter
 from server.mcap_io import RecordingWriter, summarize
+from server.plotting import plot_run
 from server.recorder import RecorderProcess
-from server.report import plot_report, records_from_sim, report, write_recording_from_sim
+from server.report import (
+    TITLE_METRICS,
+    plot_report,
+    records_from_sim,
+    report,
+    write_recording_from_sim,
+)
+
+from .image_checks import check_figure, read_png
 
 TICK_S = 1.0 / 2000.0
 
@@ -125,8 +134,20 @@ def test_report_reads_the_control_process_config_shape(tmp_path: Path) -> None:
 
 
 def test_plot_report_draws_the_figure(tmp_path: Path) -> None:
-    """test that plot_report() writes a PNG of the recording's experiment."""
+    """test that plot_report() draws the recording's experiment (not its idle lead-in): the
+    four panels with the force response and reference, error, torque and estimate over the
+    whole run, titled with the recording's name and mode."""
     result = simulate(PRESETS["fig6b"], duration_s=2.0)
     path = write_recording_from_sim(result, tmp_path / "p.mcap", idle_s=0.1)
     out = plot_report(path, tmp_path / "p.png")
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out == tmp_path / "p.png"
+    # the reference (black, dashed) lies under the response until the step and under the legend
+    info = check_figure(out, panels=[["C0", ("k", 0.4)], ["C3"], ["C2"], ["C4"]])
+    assert info["colours"] == ["C0", "C2", "C3", "C4"], info
+    # the same figure as plot_run of the simulated signals with that title: the recording
+    # carries the run exactly, so the two images are the same pixel for pixel
+    rep = report(path)
+    want = plot_run(result.signals, mode="force", title="fig6b (force)", path=tmp_path / "want.png",
+                    window_s=result.scenario.metrics_window(),
+                    metrics={k: rep["metrics"][k] for k in TITLE_METRICS})
+    assert np.array_equal(read_png(out), read_png(want))
