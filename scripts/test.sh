@@ -4,7 +4,7 @@
 # with the coverage per package printed and held to its minimums.  Extra arguments go to
 # pytest (then the minimums are not checked: a part of the suite covers less).
 #   bash scripts/test.sh                                  # everything (CI)
-#   bash scripts/test.sh -m "not browser and not rt and not slow" -p no:cov   # the fast part
+#   .venv/bin/python -m pytest -m "not browser and not rt and not slow"   # the fast part, no coverage
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test

@@ -418,9 +418,14 @@ def _json_arg(text: str | None) -> Any:
 
 
 def _emit(out: IO[str], lock: threading.Lock, obj: Mapping[str, Any]) -> None:
+    """One JSON line to the server; a server that has gone (closed pipe) is not an error:
+    the recording is finished all the same."""
     with lock:
-        out.write(json.dumps(obj, default=str) + "\n")
-        out.flush()
+        try:
+            out.write(json.dumps(obj, default=str) + "\n")
+            out.flush()
+        except (BrokenPipeError, ValueError):  # ValueError: the stream was closed
+            pass
 
 
 def _stdin_loop(rec: Recorder, out: IO[str], lock: threading.Lock) -> None:
