@@ -162,6 +162,15 @@ class ControlStack:
             self._pending_reinit = True
             self._blend_request = True
 
+    def restart_measurements(self) -> None:
+        """The actuator was moved without the controller (a simulator reset): the velocity
+        estimates restart from the next reading at zero velocity and the observers are
+        re-initialised there, so no false velocity (a jump of the angles between two ticks)
+        reaches the estimates or a following mode switch."""
+        self.dq.primed = False
+        self.dth.primed = False
+        self._pending_reinit = True
+
     def set_reference(self, ref: Reference, *, kind: str | None = None, blend: bool = True) -> None:
         """Set the position (rad) or force (N·m) reference; ``kind`` defaults to the mode."""
         kind = kind or ("force" if self.mode == "force" else "position")

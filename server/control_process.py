@@ -360,6 +360,7 @@ class ControlLoop:
 
     def _sim_reset(self, sim: Any, q0: float) -> None:
         sim.reset_state(q0)
+        self.stack.restart_measurements()  # the angles jump: no false velocity in the estimates
 
     def _set_mode(self, mode: str) -> None:
         self.stack.set_mode(mode)

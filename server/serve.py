@@ -161,10 +161,7 @@ def serve(args: argparse.Namespace) -> int:
                 from server.viser_view import ViserView
 
                 viser_port = args.viser_port or _free_port()
-                view = ViserView(hub.client, port=viser_port,
-                                 set_params=lambda upd: hub.command({"op": "params", "set": upd}),
-                                 set_human_hold=lambda q: hub.command({"op": "sim", "action": "human_hold",
-                                                                       "q_rad": q}))
+                view = ViserView.for_hub(hub, port=viser_port)  # the wiring tests/test_viser.py runs
                 view.start()
                 viser_port = view.port  # viser binds the next port if the asked one is taken
             except Exception as exc:  # noqa: BLE001 - the 3D view is optional

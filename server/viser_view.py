@@ -1,6 +1,7 @@
 """The viser 3D view of the SEA and its gain GUI, fed from the shared-memory ring.
 
     view = ViserView(client, port=8081, set_params=..., set_human_hold=...)
+    view = ViserView.for_hub(hub, port=8081)   # or wired to a server.app.Hub, as `sealab serve` does
     view.start()          # viser's server on ``port`` + a refresh thread at ``refresh_hz``
     ...
     view.stop()           # safe to call twice
@@ -61,7 +62,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from control_core.limits import CHOICES, PARAM_LIMITS
+from control_core.limits import CHOICES, PARAM_LIMITS, check_updates
 from server.client import LoopClient
 
 __all__ = ["ViserView", "GUI_PARAMS", "LINK_LENGTH_M", "SPRING_TWIST_GAIN", "EDIT_HOLD_S"]
@@ -199,6 +200,27 @@ class ViserView:
 
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+
+    @classmethod
+    def for_hub(cls, hub: Any, *, port: int, **kwargs: Any) -> ViserView:
+        """The view of ``hub``'s loop (a :class:`server.app.Hub`) wired as ``sealab serve``
+        wires it: a GUI edit is checked against :data:`PARAM_LIMITS`/:data:`CHOICES` as
+        ``PATCH /api/params`` checks it (a browser's viser client does not clamp what it
+        sends, and the loop accepts any valid configuration), then sent as
+        ``hub.command({"op": "params", ...})``; a refusal is shown in the GUI.  A drag of the
+        handle is sent as the simulator's ``human_hold`` command.  ``kwargs`` go to the
+        constructor."""
+
+        def set_params(updates: dict) -> None:
+            errors = check_updates(updates)
+            if errors:
+                raise ValueError("; ".join(f"{k} {m}" for k, m in errors.items()))
+            hub.command({"op": "params", "set": updates})
+
+        def set_human_hold(q_rad: float | None) -> None:
+            hub.command({"op": "sim", "action": "human_hold", "q_rad": q_rad})
+
+        return cls(hub.client, port=port, set_params=set_params, set_human_hold=set_human_hold, **kwargs)
 
     # -- lifecycle ---------------------------------------------------------------------
     @property

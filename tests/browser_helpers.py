@@ -7,8 +7,11 @@ panel benchmark.
             page = browser.new_page()
             page.goto(srv.url)
 
-Everything started here is stopped by its pid on exit, including the control process that
-``sealab serve`` spawns in its own session.
+``sealab serve`` is stopped as a user stops it (SIGTERM) and must then stop what it started
+itself: the control process it spawned in its own session and the recorder end, and the
+shared-memory segment is removed; otherwise the context manager fails, saying what was left
+(after ending it by its pid, so nothing outlives the test).  Its output goes to a file in the
+log folder and is part of every error it raises.
 """
 
 from __future__ import annotations
@@ -23,8 +26,9 @@ import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import httpx
 
@@ -92,6 +96,14 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()[:200]
+    except OSError:
+        return "?"
+
+
 def _stop_pid(pid: int, timeout_s: float = 8.0) -> None:
     """SIGTERM ``pid``, then SIGKILL it if it is still there after ``timeout_s``."""
     for sig, wait_s in ((signal.SIGTERM, timeout_s), (signal.SIGKILL, 2.0)):
@@ -151,7 +163,7 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
     """``sealab serve`` on a free port and a fresh shared-memory segment; stopped on exit.
     ``extra`` goes to the command line; ``auth_token``: send it with the helper's requests."""
     port = free_port()
-    shm = f"sealab-web-{uuid.uuid4().hex[:8]}"
+    shm = _segment_name("web")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="sealab-serve-"))
     log_path = log_dir / f"serve-{port}.log"
     exe = REPO / ".venv" / "bin" / "sealab"
@@ -161,6 +173,7 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
                                  "--recordings", str(log_dir / "recordings"), *extra], cwd=REPO,
                                 stdout=logf, stderr=subprocess.STDOUT)
     srv = Server(proc, port, shm, log_path, auth_token)
+    ok = False
     try:
         deadline = time.monotonic() + timeout_s
         while True:
@@ -177,19 +190,42 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
             time.sleep(0.2)
         srv.control_pids = descendants(proc.pid)
         yield srv
+        ok = True
     finally:
         srv.http.close()
         pids = set(srv.control_pids) | set(descendants(proc.pid))
+        left: list[str] = []
         if proc.poll() is None:
             proc.terminate()
             try:
                 proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
+                left.append(f"sealab serve (pid {proc.pid}) still running 15 s after SIGTERM")
                 proc.kill()
                 proc.wait()
-        # the control process runs in its own session: make sure it ended too
-        for pid in pids:
+        # what it started must end with it (the control process runs in its own session)
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline and (any(_alive(p) for p in pids) or os.path.exists(f"/dev/shm/{shm}")):
+            time.sleep(0.05)
+        left += [f"pid {p} ({_cmdline(p)}) still running" for p in sorted(pids) if _alive(p)]
+        if os.path.exists(f"/dev/shm/{shm}"):
+            left.append(f"segment /dev/shm/{shm} not removed")
+        for pid in pids:  # nothing outlives the test, whatever happened
             _stop_pid(pid)
+        if os.path.exists(f"/dev/shm/{shm}") and not any(_alive(p) for p in pids):
+            os.unlink(f"/dev/shm/{shm}")
+        if left and ok:  # (an error in the body is the one to report)
+            raise AssertionError(f"sealab serve stopped by SIGTERM left: {'; '.join(left)}\n{srv.log()}")
+
+
+def _segment_name(kind: str) -> str:
+    """A fresh segment name: the test session's (``tests.leakcheck_plugin``) under pytest,
+    else a random one (``sealab bench panel``)."""
+    try:
+        from tests.leakcheck_plugin import test_segment_name
+    except ImportError:  # pytest not installed: not a test session
+        return f"sealab-{kind}-{uuid.uuid4().hex[:8]}"
+    return test_segment_name(kind)
 
 
 def launch(pw: Any, user_dir: str, **launch: Any) -> Any:
@@ -220,22 +256,88 @@ def chromium(n: int = 1, **launch_args: Any) -> Iterator[Any]:
             shutil.rmtree(d, ignore_errors=True)
 
 
-def wait_until(fn, timeout_s: float = 10.0, interval_s: float = 0.1, what: str = "condition") -> Any:
-    """Poll ``fn()`` until it returns something truthy; return it or raise AssertionError."""
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline:
-        last = fn()
-        if last:
-            return last
-        time.sleep(interval_s)
-    what = what() if callable(what) else what  # a callable describes the state at the timeout
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what} (last: {last!r})")
-
-
 def proc_cpu_s(pid: int) -> float:
     """User + system CPU seconds of process ``pid`` (its threads included), from /proc."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     ticks = os.sysconf("SC_CLK_TCK")
     return (int(fields[11]) + int(fields[12])) / ticks
+
+
+# -- what the panel's plots show, from a screenshot ------------------------------------------
+
+_PLOTS_JS = """() => window.__sealab.plots.plots.map((p) => {
+    const r = p.root.querySelector('.u-over').getBoundingClientRect();
+    return {id: p.def.id, colours: p.def.sigs.filter((s) => s.show !== false).map((s) => s.color),
+            box: [r.x, r.y, r.width, r.height]}; })"""
+
+
+def plot_areas(page: Any) -> list[dict[str, Any]]:
+    """The panel's plots: ``id``, the ``colours`` of their shown signals (``#rrggbb``, in
+    the plot's order) and the ``box`` of their plotting area (x, y, width, height in CSS px)."""
+    return page.evaluate(_PLOTS_JS)
+
+
+def read_png(path: str | Path) -> Any:
+    """A PNG as an (H, W, 3) float array in [0, 1] (matplotlib.image)."""
+    import matplotlib.image as mpimg
+    import numpy as np
+
+    img = np.asarray(mpimg.imread(str(path)), dtype=np.float64)
+    return img[:, :, :3]
+
+
+def colour_stats(region: Any, colours: list[str], tol: float = 0.08) -> dict[str, Any]:
+    """Pixels of any of ``colours`` (``#rrggbb``, each channel within ``tol``) in ``region``
+    (H, W, 3): their number, the fractions of the region's width and height they span, and
+    the pixels of each colour (``by_colour``)."""
+    import numpy as np
+
+    masks = {}
+    for c in colours:
+        rgb = np.array([int(c[i:i + 2], 16) / 255 for i in (1, 3, 5)])
+        masks[c] = np.abs(region - rgb).max(axis=2) <= tol
+    m = np.logical_or.reduce(list(masks.values())) if masks else np.zeros(region.shape[:2], bool)
+    cols, rows = np.nonzero(m.any(axis=0))[0], np.nonzero(m.any(axis=1))[0]
+
+    def span(idx: Any, n: int) -> float:
+        return float(idx.max() - idx.min() + 1) / n if idx.size else 0.0
+
+    return {"pixels": int(m.sum()), "width": span(cols, region.shape[1]), "height": span(rows, region.shape[0]),
+            "by_colour": {c: int(v.sum()) for c, v in masks.items()}}
+
+
+def plot_contents(png: str | Path, areas: list[dict[str, Any]], viewport_width_px: float) -> dict[str, Any]:
+    """For each plot of ``areas`` (:func:`plot_areas`), what the screenshot ``png`` shows in
+    its plotting area: ``std`` of the pixel values and the ``traces`` drawn in the colours of
+    its shown signals (:func:`colour_stats`)."""
+    img = read_png(png)
+    scale = img.shape[1] / viewport_width_px  # device pixels per CSS px
+    out: dict[str, Any] = {}
+    for a in areas:
+        x, y, w, h = (round(v * scale) for v in a["box"])
+        region = img[y:y + h, x:x + w]
+        out[a["id"]] = {"size": (w, h), "std": float(region.std()) if region.size else 0.0,
+                        "traces": colour_stats(region, a["colours"])}
+    return out
+
+
+def warm_up(http: Any, timeout_s: float = 60.0) -> None:
+    """Wait until the loop behind ``http`` (an httpx client of a server) applies a costly
+    command (one its worker thread prepares) within the server's answer timeout: the first
+    one after start can take longer (imports, under coverage on a loaded machine) and is then
+    answered 503 although it is applied later.  Retries a harmless one (free motion) on 503."""
+    seen: list[str] = []
+
+    def applied() -> bool:
+        r = http.put("/api/sim/environment", json={"type": "free"})
+        if r.status_code != 503:
+            assert r.status_code == 200, f"PUT /api/sim/environment: {r.status_code} {r.text[:300]}"
+            return True
+        seen.append(r.text[:200])
+        return False
+
+    from tests.waiting import wait_until
+
+    wait_until(applied, timeout_s=timeout_s, interval_s=0.2, what="the loop to apply a command in time",
+               describe=lambda: seen[-3:])

@@ -1,25 +1,58 @@
 """Browser tests of the panel (web/): a real ``sealab serve`` driven through Debian's chromium.
 
-Each test checks an effect inside the loop through the REST API, not only in the page.
+Each test checks an effect inside the loop through the REST API, not only in the page, and
+starts from a clean loop (the ``clean`` fixture: no fault, idle, enabled, no preset, no
+disturbance, free motion, default weight, parameters and references, the link at rest
+hanging straight down) with the panel's 3D view hidden.  Files go to the tests' tmp folders.
 Skipped (with the reason) when /usr/bin/chromium or playwright is missing.
 """
 
 from __future__ import annotations
 
-import shutil
-import time
+import math
+from typing import Any
 
 import pytest
 
-from tests.browser_helpers import REPO, chromium, chromium_missing, sealab_server, wait_until
+from control_core.scenario import PRESETS, apply_settings, simulate
+from tests.browser_helpers import (
+    VIEWPORT,
+    chromium,
+    chromium_missing,
+    plot_areas,
+    plot_contents,
+    sealab_server,
+    warm_up,
+)
+from tests.state_helpers import clean_status, ok
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")
+
+HANG_RAD = -math.pi / 2  #: the link hanging straight down: at rest with zero torque (idle)
+WAIT_S = 30.0  #: timeout of a wait for the page or the loop, s (generous: the machine may be loaded)
+WAIT_MS = int(WAIT_S * 1000)  #: the same for playwright, ms
+VISER_MS = 60_000  #: viser's client renders with software WebGL in headless chromium: slow, ms
+PLOT_IDS = ("position", "error", "motor", "spring", "dob", "timing")  #: the panel's plots
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
+    """``sealab serve`` for the module, with ``loop_status()``: the loop's own published
+    state, read from its shared-memory segment (a reader; what the REST API does not show)."""
+    from server.shm import StateSegment
+
     with sealab_server(log_dir=tmp_path_factory.mktemp("serve")) as srv:
-        yield srv
+        warm_up(srv.http)
+        seg = StateSegment.attach(srv.shm)
+        try:
+            srv.loop_status = seg.read_status
+            params = ok(srv.http.get("/api/params"), "initial params")["values"]
+            srv.initial_params = {k: v for k, v in params.items() if v is not None}
+            srv.initial_references = {k: seg.read_status()["reference"][k] for k in ("position", "force")}
+            yield srv
+        finally:
+            seg.close()
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +69,37 @@ def panel(server):
         page.on("pageerror", lambda e: page.errors.append(str(e)))
         page.on("websocket", lambda ws: page.sockets.append(ws.url))
         page.goto(server.url + "?viser=0")
-        page.wait_for_function("window.__sealab !== undefined", timeout=15000)
+        page.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         yield page
+
+
+def _state(server) -> dict[str, Any]:
+    return server.get("/api/state")
+
+
+@pytest.fixture
+def clean(server, panel) -> dict[str, Any]:
+    """The known state every test starts from (asserted): a clean loop, the link at rest
+    hanging, the panel streaming with its 3D view hidden."""
+    try:
+        st = clean_status(server.http, q0_rad=HANG_RAD, params=server.initial_params,
+                          references=server.initial_references)
+        wait_until(lambda: abs(_state(server)["q_rad"] - HANG_RAD) < 1e-3 and abs(_state(server)["q_dot_rad_s"]) < 1e-3,
+                   timeout_s=WAIT_S, what="the link at rest, hanging", describe=lambda: _state(server))
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\nsealab serve log:\n{server.log()}") from None
+    if panel.locator("#viser[data-state=hidden]").count() == 0:  # a test showed the 3D view
+        panel.click("#viser-toggle")
+        panel.wait_for_selector("#viser[data-state=hidden]", timeout=WAIT_MS)
+    panel.wait_for_selector("#h-stream[data-state=open]", timeout=WAIT_MS)
+    return st
+
+
+#: the reference editor shows the preview of what it holds and Apply is enabled (an Apply
+#: enabled by the answer to an older edit's preview would only re-request the preview)
+PREVIEW_CURRENT = """() => { const r = window.__sealab.reference;
+    return !document.querySelector('#ref-apply').disabled && r.previewKey ===
+        JSON.stringify({kind: r.kind, reference: r.reference(), duration_s: r.previewDuration()}); }"""
 
 
 def diag(page) -> str:
@@ -50,77 +112,84 @@ def summary(page):
     return page.evaluate("window.__sealab.summary()")
 
 
-def test_panel_loads_and_plots_advance(server, panel):
+def test_panel_loads_and_plots_advance(server, panel, clean):
     """test that the panel loads, a preset runs from the picker, and every plot's data advances."""
     page = panel
-    wait_until(lambda: page.locator("#preset-select option").count() > 1, what="presets listed")
+    wait_until(lambda: page.locator("#preset-select option").count() > 1, timeout_s=WAIT_S, what="presets listed")
     page.select_option("#preset-select", "fig4b")
     page.click("#preset-run")
-    wait_until(lambda: (server.get("/api/status").get("preset") or {}).get("name") == "fig4b"
-               if isinstance(server.get("/api/status").get("preset"), dict)
-               else server.get("/api/status").get("preset") == "fig4b", what="preset fig4b running")
-    page.wait_for_selector("#health[data-state=ok]", timeout=10000)
+    wait_until(lambda: (server.get("/api/status")["preset"] or {}).get("name") == "fig4b", timeout_s=WAIT_S,
+               what="preset fig4b running", describe=lambda: (server.get("/api/status"), diag(page)))
+    page.wait_for_selector("#health[data-state=ok]", timeout=WAIT_MS)
     first = wait_until(lambda: (s := summary(page)) and all(p["points"] > 10 for p in s["plots"].values()) and s,
-                       timeout_s=15, what="plots drawn")
-    time.sleep(1.0)
-    second = summary(page)
-    for pid, p in second["plots"].items():
-        assert p["lastT"] > first["plots"][pid]["lastT"] + 0.3, f"plot {pid} did not advance"
-        assert p["points"] > 10
-    assert second["stream"]["frames"] > first["stream"]["frames"]
+                       timeout_s=WAIT_S, what="plots drawn", describe=lambda: summary(page))
+    # every plot's newest drawn time moves on by 0.3 s (loop time) and more frames arrive
+    second = wait_until(lambda: (s := summary(page))
+                        and all(p["lastT"] > first["plots"][k]["lastT"] + 0.3 for k, p in s["plots"].items())
+                        and s["stream"]["frames"] > first["stream"]["frames"] and s,
+                        timeout_s=WAIT_S, what="every plot advanced by 0.3 s", describe=lambda: (first, summary(page)))
+    assert set(second["plots"]) == set(PLOT_IDS)
+    assert all(p["points"] > 10 for p in second["plots"].values())
     assert page.locator(".plot").count() == 6
     assert page.locator("#mode-switch [data-mode=position][aria-pressed=true]").count() == 1
+    assert server.get("/api/status")["mode"] == "position"
     assert page.errors == []
 
 
-def test_slider_changes_gain_in_loop(server, panel):
+def test_slider_changes_gain_in_loop(server, panel, clean):
     """test that moving a gain slider and applying it changes the loop's parameter, and that
     an out-of-range typed value shows the server's field error next to the field."""
     page = panel
     name = "observer.g_dob_rad_s"
+    assert server.get("/api/params")["values"][name] != 800
     slider = page.locator(f'.gain[data-name="{name}"] input[type=range]')
     slider.fill("800")
     assert page.locator(f'.gain[data-name="{name}"].dirty').count() == 1
     assert page.input_value(f'.gain[data-name="{name}"] input[type=number]') == "800"
     page.click("#gains-apply")
-    wait_until(lambda: server.get("/api/params")["values"][name] == 800, what=f"{name} = 800 in the loop")
-    wait_until(lambda: page.locator(f'.gain[data-name="{name}"].dirty').count() == 0, what="field clean")
+    wait_until(lambda: server.get("/api/params")["values"][name] == 800, timeout_s=WAIT_S,
+               what=f"{name} = 800 in the loop", describe=lambda: diag(page))
+    wait_until(lambda: page.locator(f'.gain[data-name="{name}"].dirty').count() == 0, timeout_s=WAIT_S,
+               what="field clean")
     # a typed value beyond the limit: 422, the field says why, the loop keeps 800
     num = page.locator(f'.gain[data-name="{name}"] input[type=number]')
     num.fill("5000")
     num.press("Enter")
     err = page.locator(f'.field-error[data-field="{name}"]')
-    err.wait_for(state="visible", timeout=5000)
+    err.wait_for(state="visible", timeout=WAIT_MS)
     assert "2000" in err.inner_text()
     assert server.get("/api/params")["values"][name] == 800
     num.press("Escape")  # revert the field
     assert page.input_value(f'.gain[data-name="{name}"] input[type=number]') == "800"
 
 
-def test_reference_edit_applies(server, panel):
+def test_reference_edit_applies(server, panel, clean):
     """test that a reference edited in the panel is previewed, then applied to the loop."""
     page = panel
     page.select_option("#ref-kind", "position")
     page.click('#reference .seg-btn[data-type=constant]')
     page.fill("#ref-value", "0.25")
-    page.wait_for_function("!document.querySelector('#ref-apply').disabled", timeout=10000)
+    page.wait_for_function(PREVIEW_CURRENT, timeout=WAIT_MS)
+    assert page.evaluate("JSON.parse(window.__sealab.reference.previewKey).reference") == {
+        "type": "constant", "value": 0.25}
     assert "rad/s" in page.inner_text("#ref-peak-velocity")
     assert "N·m" in page.inner_text("#ref-peak-torque")
     v0 = server.get("/api/status")["cmd_version"]
     page.click("#ref-apply")
-    try:
-        wait_until(lambda: server.get("/api/status")["cmd_version"] > v0, what="reference command applied")
-    except AssertionError as exc:
-        raise AssertionError(f"{exc}; page: {diag(page)}") from None
-    wait_until(lambda: abs(server.get("/api/state")["q_des_rad"] - 0.25) < 1e-3, timeout_s=10,
-               what="q_des_rad = 0.25 rad in the loop")
+    wait_until(lambda: server.get("/api/status")["cmd_version"] > v0, timeout_s=WAIT_S,
+               what="reference command applied", describe=lambda: diag(page))
+    assert server.loop_status()["reference"]["position"] == {"type": "constant", "value": 0.25}
+    # idle: q_des follows q; in position control it is the applied reference
+    ok(server.http.put("/api/mode", json={"mode": "position"}), "position mode")
+    wait_until(lambda: abs(_state(server)["q_des_rad"] - 0.25) < 1e-3, timeout_s=WAIT_S,
+               what="q_des_rad = 0.25 rad in the loop", describe=lambda: _state(server))
 
 
-def test_waypoints_are_edited_on_the_chart(server, panel):
+def test_waypoints_are_edited_on_the_chart(server, panel, clean):
     """test that waypoints are added, dragged and deleted with the mouse, and the preview follows."""
     page = panel
     page.click('#reference .seg-btn[data-type=waypoints]')
-    page.wait_for_function("!document.querySelector('#ref-apply').disabled", timeout=10000)
+    page.wait_for_function(PREVIEW_CURRENT, timeout=WAIT_MS)
     n0 = page.evaluate("window.__sealab.reference.points.length")
     box = page.locator("#reference .ref-chart .u-over").bounding_box()
     # add: click on an empty spot (upper right of the plotting area)
@@ -139,141 +208,190 @@ def test_waypoints_are_edited_on_the_chart(server, panel):
     # delete it with the keyboard (it is selected)
     page.keyboard.press("Delete")
     assert page.evaluate("window.__sealab.reference.points.length") == n0
-    page.wait_for_function("!document.querySelector('#ref-apply').disabled", timeout=10000)
+    page.wait_for_function(PREVIEW_CURRENT, timeout=WAIT_MS)
     pts = page.evaluate("window.__sealab.reference.points")
     prev = page.evaluate("window.__sealab.reference.preview")
     assert max(prev["t_s"]) >= pts[-1][0]  # the preview covers every waypoint
 
 
-def test_viser_view_connects(server, panel):
-    """test that the embedded 3D view loads viser's client and opens its websocket."""
+def test_viser_view_connects(server, panel, clean):
+    """test that the panel's Show button loads viser's client in the embedded 3D view and that
+    it opens its websocket.  In a tab of its own: software WebGL may keep a page busy for long
+    on a loaded machine, and the tab is closed (not its Hide button clicked) at the end."""
+    page = panel.context.new_page()
+    sockets: list[str] = []
+    page.on("websocket", lambda ws: sockets.append(ws.url))
+    try:
+        page.goto(server.url + "?viser=0")
+        page.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
+        page.wait_for_selector("#viser[data-state=hidden]", timeout=WAIT_MS)
+        page.click("#viser-toggle")
+        page.wait_for_selector("#viser[data-state=loaded]", timeout=VISER_MS)
+        frame = wait_until(lambda: next((f for f in page.frames if "/viser/" in f.url), None), timeout_s=WAIT_S,
+                           what="viser frame", describe=lambda: [f.url for f in page.frames])
+        wait_until(lambda: frame.title() == "Viser", timeout_s=WAIT_S, what="viser client page")
+        frame.wait_for_function("document.querySelector('#root') && document.querySelector('#root').children.length > 0",
+                                timeout=VISER_MS)
+        wait_until(lambda: [u for u in sockets if "/viser" in u], timeout_s=VISER_MS / 1000,
+                   what="the viser client's websocket", describe=lambda: sockets)
+    finally:
+        page.close()
+
+
+def test_panel_screenshot_shows_every_plot(server, panel, clean, tmp_path):
+    """test that a screenshot of the panel (in tmp_path) shows every plot's area drawn: not
+    blank, traces in its signals' colours over most of the width, the link angle moving."""
     page = panel
-    assert page.locator("#viser[data-state=hidden]").count() == 1
-    page.click("#viser-toggle")
-    page.wait_for_selector("#viser[data-state=loaded]", timeout=20000)
-    frame = wait_until(lambda: next((f for f in page.frames if "/viser/" in f.url), None), what="viser frame")
-    wait_until(lambda: frame.title() == "Viser", what="viser client page")
-    frame.wait_for_function("document.querySelector('#root') && document.querySelector('#root').children.length > 0",
-                            timeout=20000)
-    wait_until(lambda: [u for u in page.sockets if "/ws/stream" not in u], timeout_s=20,
-               what="the viser client's websocket")
+    ok(server.http.put("/api/reference", json={"kind": "position", "reference": {
+        "type": "sine", "amplitude": 0.3, "frequency_hz": 1.0, "offset": HANG_RAD + 0.4}}), "sine reference")
+    ok(server.http.put("/api/mode", json={"mode": "position"}), "position mode")
+    areas = plot_areas(page)
+    assert {a["id"] for a in areas} == set(PLOT_IDS), areas
+    path = tmp_path / "panel.png"
 
+    def drawn() -> dict[str, Any] | None:
+        page.screenshot(path=str(path))
+        seen = plot_contents(path, areas, VIEWPORT["width"])
+        for s in seen.values():
+            if not (s["std"] > 0.03 and s["traces"]["pixels"] >= 150 and s["traces"]["width"] >= 0.5):
+                return None
+        if seen["position"]["traces"]["height"] < 0.3:  # the sine, not a flat line
+            return None
+        return seen
 
-def test_panel_screenshot(server, panel, tmp_path_factory):
-    """test that the panel renders a screenshot (saved under the tmp dir and recordings/panel.png)."""
-    page = panel
-    page.wait_for_timeout(500)
-    path = tmp_path_factory.mktemp("screens") / "panel.png"
-    page.screenshot(path=str(path))
-    assert path.stat().st_size > 20_000
-    dest = REPO / "recordings" / "panel.png"
-    dest.parent.mkdir(exist_ok=True)
-    shutil.copyfile(path, dest)
-    page.click("#viser-toggle")  # hide the 3D view again (CPU)
-    page.wait_for_selector("#viser[data-state=hidden]", timeout=5000)
-
-
-def test_emergency_stop_stops(server, panel):
-    """test that the STOP button latches ESTOP (shown in the panel), zeroes the torque, and
-    that the fault can be cleared from the panel; Esc stops too."""
-    page = panel
-    page.click("#estop")
-    page.wait_for_selector("#fault-banner:not([hidden])", timeout=5000)
-    assert "ESTOP" in page.inner_text("#fault-names")
-    st = server.get("/api/status")
-    assert st["fault"]["bits"] and "ESTOP" in st["fault"]["names"]
-    time.sleep(0.05)
-    state = server.get("/api/state")
-    assert state["tau_m_applied_Nm"] == 0.0
-    assert state["fault"] != 0 and state["mode"] == 0
-    page.click("#fault-clear")
-    wait_until(lambda: server.get("/api/status")["fault"]["bits"] == 0, what="fault cleared")
-    page.wait_for_selector("#fault-banner[hidden]", state="attached", timeout=5000)
-    # the keyboard: Esc outside a text field is the emergency stop
-    page.locator("body").click(position={"x": 5, "y": 990})
-    page.keyboard.press("Escape")
-    wait_until(lambda: "ESTOP" in server.get("/api/status")["fault"]["names"], what="ESTOP by Esc")
-    page.click("#fault-clear")
-    wait_until(lambda: server.get("/api/status")["fault"]["bits"] == 0, what="fault cleared again")
+    seen = wait_until(drawn, timeout_s=30.0, interval_s=0.5, what="every plot drawn in the screenshot",
+                      describe=lambda: plot_contents(path, areas, VIEWPORT["width"]) if path.exists() else None)
+    print({pid: (round(s["std"], 3), s["traces"]) for pid, s in seen.items()})
     assert page.errors == []
 
 
-def test_second_panel_takes_control(server, panel):
+def test_emergency_stop_stops(server, panel, clean):
+    """test that the STOP button latches ESTOP (shown in the panel), zeroes the torque, and
+    that the fault can be cleared from the panel; Esc stops too."""
+    page = panel
+    ok(server.http.put("/api/reference", json={"kind": "position", "reference": {"type": "constant",
+                                                                              "value": HANG_RAD + 0.4}}))
+    ok(server.http.put("/api/mode", json={"mode": "position"}), "position mode")
+    wait_until(lambda: abs(_state(server)["tau_m_applied_Nm"]) > 0.0, timeout_s=WAIT_S,
+               what="torque applied under position control", describe=lambda: _state(server))
+    page.click("#estop")
+    page.wait_for_selector("#fault-banner:not([hidden])", timeout=WAIT_MS)
+    assert "ESTOP" in page.inner_text("#fault-names")
+    st = server.get("/api/status")
+    assert st["fault"]["bits"] and "ESTOP" in st["fault"]["names"] and st["mode"] == "idle"
+    state = wait_until(lambda: (s := _state(server))["fault"] != 0 and s, timeout_s=WAIT_S,
+                       what="a record with the fault")
+    assert state["tau_m_applied_Nm"] == 0.0 and state["mode"] == 0
+    page.click("#fault-clear")
+    wait_until(lambda: server.get("/api/status")["fault"]["bits"] == 0, timeout_s=WAIT_S, what="fault cleared")
+    page.wait_for_selector("#fault-banner[hidden]", state="attached", timeout=WAIT_MS)
+    # the keyboard: Esc outside a text field is the emergency stop
+    page.locator("body").click(position={"x": 5, "y": 990})
+    page.keyboard.press("Escape")
+    wait_until(lambda: "ESTOP" in server.get("/api/status")["fault"]["names"], timeout_s=WAIT_S, what="ESTOP by Esc")
+    page.click("#fault-clear")
+    wait_until(lambda: server.get("/api/status")["fault"]["bits"] == 0, timeout_s=WAIT_S, what="fault cleared again")
+    assert page.errors == []
+
+
+def test_second_panel_takes_control(server, panel, clean):
     """test that a second panel is refused while the first holds control, says so, and can
     take control explicitly (the server's control lease)."""
     first = panel
-    # the fig4b preset's random torque may still be acting on the free (idle) link and have
-    # spun it beyond the position limits: remove it and put the link back
-    server.http.delete("/api/sim/disturbances").raise_for_status()
-    server.post("/api/sim/reset", {"q0_rad": 0.0})
     first.click("#mode-switch [data-mode=idle]")  # the first panel acts: it holds the lease
-    wait_until(lambda: server.get("/api/status")["mode"] == "idle", what="mode idle")
+    wait_until(lambda: server.get("/api/control")["holder"] is not None, timeout_s=WAIT_S,
+               what="the first panel holds control", describe=lambda: server.get("/api/control"))
     second = first.context.new_page()
     try:
         second.toasts = []
         second.on("console", lambda m: second.toasts.append(m.text) if "toast" in m.text else None)
         second.goto(server.url + "?viser=0")
-        second.wait_for_function("window.__sealab !== undefined", timeout=15000)
+        second.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         second.evaluate("""() => new MutationObserver((ms) => ms.forEach((m) => m.addedNodes.forEach((n) =>
             console.log('toast: ' + n.textContent)))).observe(document.querySelector('#toasts'), {childList: true})""")
-        second.wait_for_selector("#h-control[data-state=other]", timeout=10000)
+        second.wait_for_selector("#h-control[data-state=other]", timeout=WAIT_MS)
         second.click("#mode-switch [data-mode=position]")
-        second.wait_for_selector("#take-control:not([hidden])", timeout=5000)
+        second.wait_for_selector("#take-control:not([hidden])", timeout=WAIT_MS)
         assert server.get("/api/status")["mode"] == "idle"  # refused
         second.click("#take-control")
-        second.wait_for_selector("#h-control[data-state=you]", timeout=5000)
+        second.wait_for_selector("#h-control[data-state=you]", timeout=WAIT_MS)
         second.click("#mode-switch [data-mode=position]")
-        wait_until(lambda: server.get("/api/status")["mode"] == "position",
-                   what=lambda: (f"mode position from panel 2 ({diag(second)}; toasts seen {second.toasts}; "
-                                 f"control {server.get('/api/control')}; status {server.get('/api/status')})"))
+        wait_until(lambda: server.get("/api/status")["mode"] == "position", timeout_s=WAIT_S,
+                   what="mode position from panel 2",
+                   describe=lambda: (f"{diag(second)}; toasts seen {second.toasts}; "
+                                     f"control {server.get('/api/control')}; status {server.get('/api/status')}"))
     finally:
         second.close()  # its stream closes: the lease is released
-    first.wait_for_selector("#h-control:not([data-state=other])", timeout=10000)
+    first.wait_for_selector("#h-control:not([data-state=other])", timeout=WAIT_MS)
 
 
-def test_panel_with_token(panel, tmp_path_factory):
+def test_panel_with_token(panel, clean, tmp_path):
     """test that a panel opened as http://host/?token=... (a token-protected server) streams
     and acts with the token."""
     with sealab_server("--token", "sealab-test-token", "--no-viser", auth_token="sealab-test-token",
-                       log_dir=tmp_path_factory.mktemp("serve-token")) as srv:
+                       log_dir=tmp_path) as srv:
         assert srv.http.get("/api/status", headers={"Authorization": ""}).status_code == 401
         page = panel.context.new_page()  # one playwright per process: a new tab of the same browser
         try:
             errors = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(srv.url + "?token=sealab-test-token")
-            page.wait_for_selector("#h-stream[data-state=open]", timeout=15000)
-            page.wait_for_selector("#health[data-state=ok]", timeout=10000)
+            page.wait_for_selector("#h-stream[data-state=open]", timeout=WAIT_MS)
+            page.wait_for_selector("#health[data-state=ok]", timeout=WAIT_MS)
+            # a fresh loop: idle, no fault, the link at rest (within the limits: position control may start)
+            st = srv.get("/api/status")
+            assert st["mode"] == "idle" and st["fault"]["bits"] == 0 and st["preset"] is None, st
+            wait_until(lambda: abs((s := _state(srv))["q_dot_rad_s"]) < 1e-3 and abs(s["q_rad"]) < 3.0,
+                       timeout_s=WAIT_S, what="the link at rest", describe=lambda: _state(srv))
             page.click("#mode-switch [data-mode=position]")
-            wait_until(lambda: srv.get("/api/status")["mode"] == "position", what="mode set with the token")
-            page.wait_for_selector("#viser[data-state=missing]", timeout=10000)  # --no-viser: placeholder
+            wait_until(lambda: srv.get("/api/status")["mode"] == "position", timeout_s=WAIT_S,
+                       what="mode set with the token", describe=lambda: srv.log())
+            page.wait_for_selector("#viser[data-state=missing]", timeout=WAIT_MS)  # --no-viser: placeholder
             assert errors == []
         finally:
             page.close()
 
 
-def test_recording_and_experiment_from_the_panel(server, panel):
-    """test that Record/Stop in the panel makes a listed recording and Run executes a preset whose metrics appear."""
+def test_recording_and_experiment_from_the_panel(server, panel, clean):
+    """test that Record/Stop in the panel makes a listed recording of every sample, and Run
+    executes a preset whose metrics are the simulator's for the same preset."""
     page = panel
-    if server.get("/api/status")["fault"]["bits"]:  # not this test's subject: start clean
-        server.post("/api/fault/clear")
     page.fill("#recordings input[aria-label='recording name']", "panel rec")
     page.click("#rec-toggle")
-    wait_until(lambda: server.get("/api/recordings")["active"] == "panel_rec.mcap", what="recording started")
-    time.sleep(1.0)
+    wait_until(lambda: server.get("/api/recordings")["active"] == "panel_rec.mcap", timeout_s=WAIT_S,
+               what="recording started", describe=lambda: diag(page))
+
+    def recorded() -> int:
+        rec = {r["name"]: r for r in server.get("/api/recordings")["recordings"]}.get("panel_rec.mcap") or {}
+        return rec.get("samples") or 0
+
+    wait_until(lambda: recorded() >= 2000, timeout_s=WAIT_S, what="1 s of samples recorded",
+               describe=lambda: server.get("/api/recordings"))
     page.click("#rec-toggle")
-    wait_until(lambda: server.get("/api/recordings")["active"] is None, what="recording stopped")
+    wait_until(lambda: server.get("/api/recordings")["active"] is None, timeout_s=WAIT_S, what="recording stopped")
     rec = {r["name"]: r for r in server.get("/api/recordings")["recordings"]}["panel_rec.mcap"]
-    assert rec["samples"] > 1000 and rec["drops"] == 0
-    wait_until(lambda: page.locator("#rec-list tr[data-name='panel_rec.mcap'] a").count() == 1,
+    assert rec["samples"] >= 2000 and rec["drops"] == 0, rec
+    wait_until(lambda: page.locator("#rec-list tr[data-name='panel_rec.mcap'] a").count() == 1, timeout_s=WAIT_S,
                what="recording listed with a download link")
+
     page.select_option("#experiments select", "fig6a")
     page.fill("#experiments input[type='number']", "2")
+    # metrics from the ring: the recording path is the Record/Stop above (an experiment's
+    # recording also copies the ring's backlog, whose stop can outlast the runner's 10 s
+    # under coverage on a loaded machine)
+    page.uncheck("#experiments input[type='checkbox']")
     page.click("#exp-run")
-    wait_until(lambda: server.get("/api/experiments") and server.get("/api/experiments")[0]["state"] == "done",
-               timeout_s=60, what=lambda: f"experiment done ({server.get('/api/experiments')[:1]})")
+    wait_until(lambda: (runs := server.get("/api/experiments")) and runs[0]["state"] in ("done", "failed"),
+               timeout_s=90.0, what="experiment finished", describe=lambda: server.get("/api/experiments")[:1])
     run = server.get("/api/experiments")[0]
-    assert run["metrics"]["rms_error"] > 0
-    wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(),
+    assert run["state"] == "done" and run["preset"] == "fig6a" and run["duration_s"] == 2.0 and run["drops"] == 0, (
+        f"{run['state']}: {run.get('error')}; {run}\n{server.log()}")
+    # the live loop runs the simulator tick by tick: the same numbers as `sealab sim fig6a`
+    # with the same duration (identical to 5 digits in repeated runs; 1 % allowed)
+    expected = simulate(apply_settings(PRESETS["fig6a"], {"duration_s": 2.0})).metrics()
+    for k in ("rms_error", "max_error", "hf_torque_rms", "peak_torque"):
+        assert run["metrics"][k] == pytest.approx(expected[k], rel=0.01), (k, run["metrics"], expected)
+    assert run["metrics"]["saturated_fraction"] == expected["saturated_fraction"] == 0.0
+    wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(), timeout_s=WAIT_S,
                what="experiment listed as done")
     assert not page.errors, page.errors

@@ -218,3 +218,25 @@ def test_entering_a_mode_outside_the_position_limits_is_refused(loop):
     run(loop, 3)
     status, msg = send(loop, {"op": "mode", "mode": "position"})
     assert status == ACK_OK, msg
+
+
+def test_sim_reset_gives_no_false_velocity_and_a_following_switch_holds_the_link(loop):
+    """test that after a simulator reset the velocity estimates stay at rest (the angles jump
+    between two ticks, the actuator does not move) and position control engaged right after
+    holds the link where it was put"""
+    run(loop, 2000)  # idle: the link swings down under its weight
+    assert loop.seg.latest()["q_rad"] < -0.1
+    status, msg = send(loop, {"op": "sim", "action": "reset", "q0_rad": 0.4})
+    assert status == ACK_OK, msg
+    run(loop, 10)
+    recs = loop.seg.window(10)
+    assert np.all(np.abs(recs["q_dot_rad_s"]) < 0.5), recs["q_dot_rad_s"]
+    assert np.all(np.abs(recs["theta_dot_rad_s"]) < 0.5), recs["theta_dot_rad_s"]
+    ref = {"type": "constant", "value": 0.4}
+    for payload in ({"op": "reference", "kind": "position", "reference": ref}, {"op": "mode", "mode": "position"}):
+        status, msg = send(loop, payload)
+        assert status == ACK_OK, msg
+    run(loop, 2000)
+    recs = loop.seg.window(2000)
+    assert loop.fault == 0
+    assert np.max(np.abs(recs["q_rad"] - 0.4)) < 0.05, (recs["q_rad"].min(), recs["q_rad"].max())

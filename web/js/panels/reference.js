@@ -114,6 +114,7 @@ export class ReferenceEditor {
   }
 
   changed() {
+    this.seq++;                      // an answer to an older edit's preview must not enable Apply
     this.applyBtn.disabled = true;
     this.fitPeriod();
     this.requestPreview();
