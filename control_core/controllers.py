@@ -34,10 +34,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .params import ControllerConfig, ParameterError
-from .references import Blend, Constant, Reference
 from .equations import position_terms
 from .observers import PolyDisturbanceObserver
+from .params import ControllerConfig, ParameterError
+from .references import Blend, Constant, Reference
 from .sensors import Differentiator, LowPass
 
 __all__ = ["MODES", "ControlStack", "TickOutput"]

@@ -55,6 +55,11 @@ GRAVITY_M_S2 = 9.81
 DEFAULT_REDUCTION = 20.0
 
 
+DEFAULT_TICK_RATE_HZ: float = 2000.0
+"""The control loop's tick rate, Hz (the paper's 0.5 ms sampling period); every default
+of the project refers to this one."""
+
+
 class ParameterError(ValueError):
     """A parameter is out of its valid range or not finite."""
 
@@ -101,7 +106,7 @@ class NominalModel:
         _check_nonneg(self, "b_m", "b_l")
 
     @classmethod
-    def from_table1(cls, reduction: float = DEFAULT_REDUCTION) -> "NominalModel":
+    def from_table1(cls, reduction: float = DEFAULT_REDUCTION) -> NominalModel:
         """Table I (motor-shaft values) referred to the link through ``reduction``."""
         n2 = reduction**2
         return cls(J_m=2.2e-6 * n2, J_l=4.0e-6 * n2, k=0.14 * n2)
@@ -283,7 +288,7 @@ class ControllerConfig:
     observer: ObserverGains = field(default_factory=ObserverGains)
     position: PositionGains = field(default_factory=PositionGains)
     force: ForceGains = field(default_factory=ForceGains)
-    tick_rate_hz: float = 2000.0
+    tick_rate_hz: float = DEFAULT_TICK_RATE_HZ
     tau_max_Nm: float = 8.0  #: the controller's own output clamp, N·m (link side)
 
     def __post_init__(self) -> None:

@@ -9,16 +9,16 @@ parameters, environment, disturbances, a ρ schedule, duration and the metrics w
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from .controllers import ControlStack
 from .disturbances import DisturbanceSet, disturbance_from_dict
 from .metrics import compute_metrics
-from .params import (ControllerConfig, ParameterError, PlantParams, PositionGains,
-                     flatten, with_updates)
+from .params import ControllerConfig, ParameterError, PlantParams, PositionGains, flatten, with_updates
 from .plant import Environment, FreeMotion, Human, Plant, Wall
 from .references import Reference, reference_from_dict
 from .sensors import quantize
@@ -117,7 +117,7 @@ class Scenario:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Scenario":
+    def from_dict(cls, d: dict[str, Any]) -> Scenario:
         """Inverse of :meth:`to_dict`; missing keys take the defaults.  ``controller`` and
         ``plant`` are flat dotted-name dicts (as ``to_dict`` writes them).  Raises
         :class:`ParameterError` naming the bad field."""

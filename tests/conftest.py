@@ -11,7 +11,7 @@ from control_core.scenario import PRESETS, SimResult, simulate
 pytest_plugins = ["tests.coverage_plugin", "tests.leakcheck_plugin"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def run_preset(name: str) -> SimResult:
     return simulate(PRESETS[name])
 

@@ -4,7 +4,7 @@
     boxes = axes_boxes(img)                    # the plot frames, top to bottom
     check_figure(path, panels=[["C0", "k"], ["C3"], ["C2"], ["C4"]])
 
-:func:`check_figure` asserts, for a matplotlib figure of stacked panels (``server.plotting``'s
+:func:`check_figure` asserts, for a matplotlib figure of stacked panels (``server.analysis.plotting``'s
 four-panel figure): one frame per expected panel; in each, the expected trace colours drawn,
 spread over most of the panel's width (a trace squeezed into a corner, e.g. by a wrong x
 range, fails); several distinct trace colours in the figure; a title above the first panel;
@@ -22,7 +22,7 @@ import numpy as np
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
-#: matplotlib's default colour cycle (tab10) and the fixed colours server.plotting uses
+#: matplotlib's default colour cycle (tab10) and the fixed colours server.analysis.plotting uses
 COLOURS: dict[str, tuple[float, float, float]] = {
     name: tuple(int(h[i:i + 2], 16) / 255 for i in (1, 3, 5))  # type: ignore[misc]
     for name, h in {

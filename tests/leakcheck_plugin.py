@@ -10,7 +10,7 @@ own precisely, with a token made at its start:
 - test segments are named by :func:`test_segment_name` (``sealab-t<token>-<kind>-<8 hex>``);
 - ``SEALAB_SHM_CLEANUP_PREFIX`` is set to that prefix: the ``sealab serve`` / ``sealab
   control`` processes of this session remove only this session's stale segments at start,
-  never those of another run (:func:`server.shm.remove_stale_segments`).
+  never those of another run (:func:`server.ipc.shm.remove_stale_segments`).
 
 The suite's own, then, are: the processes that carry the token (environment or command line)
 or descend from the pytest process (multiprocessing's resource tracker excepted), and the
@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server.layout import HEADER_DTYPE, MAGIC
-from server.shm import CLEANUP_PREFIX_ENV, SHM_DIR
+from server.ipc.shm import CLEANUP_PREFIX_ENV, SHM_DIR
+from server.protocol.layout import HEADER_DTYPE, MAGIC
 
 TOKEN_ENV = "SEALAB_TEST_SESSION"
 """Environment variable holding the session token (inherited by every subprocess)."""

@@ -20,10 +20,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from server.client import LoopClient
+from server.ipc.client import LoopClient
+from server.testing.waiting import wait_until
 
 from .leakcheck_plugin import log_dir, test_segment_name
-from .waiting import wait_until
 
 __all__ = ["control_process", "output_tail", "popen_logged", "segment_exists", "stop_process",
            "test_segment_name"]
@@ -92,7 +92,7 @@ def control_process(*extra: str, backend: str = "sim",
     On exit the process is stopped by SIGTERM (SIGKILL after 10 s, reported); a test may
     have killed it itself.  Start-up failures carry the process's output."""
     name = test_segment_name("loop")
-    proc = popen_logged([sys.executable, "-m", "server.control_process", "--shm", name, "--backend", backend,
+    proc = popen_logged([sys.executable, "-m", "server.loop.control", "--shm", name, "--backend", backend,
                          *extra], f"control-{name}")
     client: LoopClient | None = None
     try:

@@ -27,7 +27,8 @@ from collections.abc import Iterator
 
 import httpx
 
-from server.shm import StateSegment, pid_alive
+from server.ipc.shm import StateSegment, pid_alive
+from server.testing.waiting import WaitTimeout, wait_until
 
 from .loop_helpers import (
     output_tail,
@@ -36,7 +37,6 @@ from .loop_helpers import (
     stop_process,
     test_segment_name,
 )
-from .waiting import WaitTimeout, wait_until
 
 __all__ = ["descendants", "free_port", "serve", "start_serve", "stop", "test_segment_name", "wait_ready",
            "writer_pid"]

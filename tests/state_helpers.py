@@ -10,8 +10,7 @@ import math
 from typing import Any
 
 from control_core.params import PlantParams
-
-from .waiting import wait_until
+from server.testing.waiting import wait_until
 
 DEFAULT_WEIGHT_KG = PlantParams().weight_kg
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from server.app import Hub, create_app
+from server.api.app import Hub, create_app
 
 from .loop_helpers import control_process
 
@@ -276,7 +276,7 @@ def test_recording_start_stop_list_download_delete(api, tmp_path):
     data = tc.get(f"/api/recordings/{name}").content
     p = tmp_path / name
     p.write_bytes(data)
-    from server.mcap_io import read_recording
+    from server.recording.mcap_io import read_recording
 
     records, events, meta = read_recording(p)
     assert records.size == stop["samples"] and np.all(np.diff(records["seq"].astype(np.int64)) == 1)

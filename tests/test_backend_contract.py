@@ -27,8 +27,7 @@ import pytest
 from control_core.params import SensorParams
 from hardware import Backend, BackendState, BackendStateError, Feedback, Status
 from hardware.sim import SimBackend
-
-from .waiting import wait_until
+from server.testing.waiting import wait_until
 
 
 @dataclass

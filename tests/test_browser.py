@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from control_core.scenario import PRESETS, apply_settings, simulate
-from tests.browser_helpers import (
+from server.testing.browser import (
     VIEWPORT,
     chromium,
     chromium_missing,
@@ -24,8 +24,8 @@ from tests.browser_helpers import (
     sealab_server,
     warm_up,
 )
+from server.testing.waiting import wait_until
 from tests.state_helpers import clean_status, ok
-from tests.waiting import wait_until
 
 pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")
 
@@ -40,7 +40,7 @@ PLOT_IDS = ("position", "error", "motor", "spring", "dob", "timing")  #: the pan
 def server(tmp_path_factory):
     """``sealab serve`` for the module, with ``loop_status()``: the loop's own published
     state, read from its shared-memory segment (a reader; what the REST API does not show)."""
-    from server.shm import StateSegment
+    from server.ipc.shm import StateSegment
 
     with sealab_server(log_dir=tmp_path_factory.mktemp("serve")) as srv:
         warm_up(srv.http)

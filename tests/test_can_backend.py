@@ -35,13 +35,13 @@ from hardware.can_protocol import (
 )
 from hardware.emulated_device import EmulatedSeaDevice
 from hardware.sim import SimBackend
-from server.control_process import ControlLoop
-from server.layout import ACK_OK
-from server.records import metrics_from_records
-from server.shm import StateSegment
+from server.analysis.records import metrics_from_records
+from server.ipc.shm import StateSegment
+from server.loop.control import ControlLoop
+from server.protocol.layout import ACK_OK
+from server.testing.waiting import wait_until
 
 from .loop_helpers import test_segment_name
-from .waiting import wait_until
 
 # Tests of behaviour, not of real-time timing: deadlines long enough that a loaded test machine
 # neither misses a frame nor trips the device watchdog (the tests that want those set their own).

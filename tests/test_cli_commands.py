@@ -32,22 +32,22 @@ from mcap.reader import make_reader
 from mcap.writer import MCAP0_MAGIC
 
 from control_core.scenario import PRESETS, SimResult, simulate
+from server.analysis.report import records_from_sim, write_recording_from_sim
 from server.cli import main as cli_main
-from server.client import LoopClient
-from server.layout import Mode, WriterState
-from server.mcap_io import (
+from server.ipc.client import LoopClient
+from server.protocol.layout import Mode, WriterState
+from server.recording.mcap_io import (
     RECORDS_TOPIC,
     RecordingWriter,
     load_recording,
     read_recording,
 )
-from server.recorder import RecorderProcess
-from server.report import records_from_sim, write_recording_from_sim
+from server.recording.recorder import RecorderProcess
 from server.rt import CPU_LATENCY_DEVICE, default_loop_cpu
+from server.testing.waiting import wait_until
 
 from .image_checks import axes_boxes, check_figure, read_png, shaded_fraction
 from .test_rt import cyclictest_permitted, fifo_permitted
-from .waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 _EXE = REPO / ".venv" / "bin" / "sealab"
@@ -513,7 +513,7 @@ TIMING_KEYS = ["ticks", "lateness_p50_us", "lateness_p99_us", "lateness_p999_us"
 
 
 def _check_timing(fig: dict[str, Any], proc: Proc, seconds: float, prefix: str = "") -> None:
-    """The loop timing figures of server.bench.timing_figures over ≈ ``seconds`` at 2 kHz."""
+    """The loop timing figures of server.bench.loop.timing_figures over ≈ ``seconds`` at 2 kHz."""
     g = {k[len(prefix):]: v for k, v in fig.items() if k.startswith(prefix)}
     assert set(TIMING_KEYS) <= set(g), str(proc)
     ticks = _num(g, "ticks", 0.3 * 2000 * seconds, 1.3 * 2000 * seconds, proc)
@@ -647,7 +647,7 @@ def test_bench_panel(tmp_path: Path) -> None:
     """test that `sealab bench panel --seconds 1` (three 5 s phases) measures stream latency,
     the browser's redraw and latency, and the server's CPU with two browsers, with targets
     consistent with the figures"""
-    from .browser_helpers import chromium_missing
+    from server.testing.browser import chromium_missing
 
     reason = chromium_missing()
     if reason:

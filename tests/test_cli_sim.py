@@ -22,8 +22,8 @@ from control_core.scenario import (
     get_preset,
     simulate,
 )
-from server.cli import json_safe
 from server.cli import main as cli_main
+from server.protocol.strict_json import json_safe
 
 from .image_checks import (
     axes_boxes,

@@ -10,10 +10,10 @@ import pytest
 from control_core.scenario import PRESETS, simulate
 from hardware import BackendState
 from hardware.sim import SimBackend
-from server.control_process import ACK_INVALID, ACK_REFUSED, ControlLoop, Fault
-from server.layout import ACK_OK
-from server.records import metrics_from_records
-from server.shm import StateSegment
+from server.analysis.records import metrics_from_records
+from server.ipc.shm import StateSegment
+from server.loop.control import ACK_INVALID, ACK_REFUSED, ControlLoop, Fault
+from server.protocol.layout import ACK_OK
 
 from .loop_helpers import test_segment_name
 

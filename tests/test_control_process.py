@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from control_core.scenario import PRESETS, simulate
-from server.client import CommandRejected, LoopClient
-from server.records import metrics_from_records
-from server.shm import StateSegment
+from server.analysis.records import metrics_from_records
+from server.ipc.client import CommandRejected, LoopClient
+from server.ipc.shm import StateSegment
+from server.testing.waiting import wait_until
 
 from .loop_helpers import control_process, output_tail, popen_logged, segment_exists, stop_process
-from .waiting import wait_until
 
 
 def test_preset_in_the_real_process_matches_sealab_sim():
@@ -103,7 +103,7 @@ def test_killed_control_process_is_seen_dead_at_once_and_restart_is_clean():
         assert proc.returncode == -signal.SIGKILL
         assert segment_exists(name)  # a killed writer cannot remove its segment
         # a new process replaces the stale segment of the dead one
-        new = popen_logged([sys.executable, "-m", "server.control_process", "--shm", name, "--no-rt"],
+        new = popen_logged([sys.executable, "-m", "server.loop.control", "--shm", name, "--no-rt"],
                            f"control-restart-{name}")
         c2 = None
         try:

@@ -9,12 +9,12 @@ import time
 
 import pytest
 
-from server.mcap_io import read_recording, recover
-from server.shm import StateSegment, pid_alive, remove_stale_segments
+from server.ipc.shm import StateSegment, pid_alive, remove_stale_segments
+from server.recording.mcap_io import read_recording, recover
+from server.testing.waiting import wait_until
 
 from .loop_helpers import output_tail, popen_logged, segment_exists, test_segment_name
 from .serve_helpers import descendants, free_port, serve, start_serve, stop, wait_ready
-from .waiting import wait_until
 
 
 def _control_pid(shm: str) -> int:
@@ -121,7 +121,7 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
         assert r.status_code == 200, r.text
         loop_pid = _control_pid(shm)
         def recorders() -> list[int]:
-            return [p for p in _children(proc.pid) if "server.recorder" in _cmdline(p)]
+            return [p for p in _children(proc.pid) if "server.recording.recorder" in _cmdline(p)]
 
         recorder = wait_until(recorders, timeout_s=20, what="the recorder process running",
                               describe=lambda: {p: _cmdline(p) for p in _children(proc.pid)})
@@ -151,7 +151,7 @@ def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_
     import subprocess
     import sys
 
-    from server.client import LoopClient
+    from server.ipc.client import LoopClient
 
     port = free_port()
     shm = test_segment_name("can")
@@ -162,7 +162,7 @@ def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_
     try:
         first = json.loads(dev.stdout.readline())  # the device is up and listening
         assert first["state"] in ("UNCONFIGURED", "DISABLED")
-        ctl = popen_logged([sys.executable, "-m", "server.control_process", "--shm", shm, "--backend", "can",
+        ctl = popen_logged([sys.executable, "-m", "server.loop.control", "--shm", shm, "--backend", "can",
                             "--backend-options", json.dumps({"interface": "sealab-tcp", "max_missed": 100,
                                                              "channel": f"127.0.0.1:{port}"})], f"control-{shm}")
         client = wait_until(lambda: LoopClient.attach(shm, timeout_s=0.5), timeout_s=30,

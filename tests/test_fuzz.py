@@ -8,7 +8,7 @@ import pytest
 schemathesis = pytest.importorskip("schemathesis")
 from hypothesis import HealthCheck, settings  # noqa: E402
 
-from server.app import Hub, create_app  # noqa: E402
+from server.api.app import Hub, create_app  # noqa: E402
 
 from .loop_helpers import control_process  # noqa: E402
 

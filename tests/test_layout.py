@@ -8,7 +8,7 @@ import pytest
 
 from control_core.controllers import TickOutput
 from hardware import Feedback
-from server.layout import RECORD_FIELDS, RecordStruct, record_filler
+from server.protocol.layout import RECORD_FIELDS, RecordStruct, record_filler
 
 
 def test_that_every_field_source_names_an_attribute_of_its_object():

@@ -28,13 +28,13 @@ from control_core.params import ControllerConfig
 from control_core.scenario import PRESETS, _schedule_value, simulate
 from hardware import Backend, BackendIOError, BackendState, Feedback
 from hardware.sim import SimBackend
-from server.control_process import ACK_REFUSED, MAX_FEEDBACK_GAP_S, ControlLoop, Fault
-from server.layout import ACK_OK
-from server.records import metrics_from_records
-from server.shm import StateSegment
+from server.analysis.records import metrics_from_records
+from server.ipc.shm import StateSegment
+from server.loop.control import ACK_REFUSED, MAX_FEEDBACK_GAP_S, ControlLoop, Fault
+from server.protocol.layout import ACK_OK
+from server.testing.waiting import wait_until
 
 from .loop_helpers import test_segment_name
-from .waiting import wait_until
 
 SINE = {"type": "sine", "amplitude": 0.1, "frequency_hz": 1.0}
 NEVER: tuple[int, ...] = ()

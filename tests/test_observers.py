@@ -12,8 +12,8 @@ from control_core.disturbances import Disturbance
 from control_core.observers import PolyDisturbanceObserver, observer_gain
 from control_core.params import PlantParams
 from control_core.plant import Plant
-from control_core.scenario import PRESETS
 from control_core.references import Constant
+from control_core.scenario import PRESETS
 from control_core.sensors import quantize
 
 T = 5e-4

@@ -1,4 +1,4 @@
-"""Tests of the MCAP recorder (server.recorder, server.mcap_io) with a real writer process,
+"""Tests of the MCAP recorder (server.recording.recorder, server.recording.mcap_io) with a real writer process,
 the real shared-memory ring and the mcap library's reader."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import MCAP0_MAGIC
 
-from server.bench_recorder import ReplayWriter
-from server.layout import RECORD_DTYPE, RECORD_FIELDS, Mode, empty_records
-from server.mcap_io import (
+from server.ipc.shm import SegmentNotFound, StateSegment
+from server.protocol.layout import RECORD_DTYPE, RECORD_FIELDS, Mode, empty_records
+from server.recording.mcap_io import (
     RECORDS_TOPIC,
     STATE_TOPIC,
     TF_LINK_TOPIC,
@@ -34,10 +34,9 @@ from server.mcap_io import (
     recover,
     state_schema,
 )
-from server.recorder import Recorder, RecorderError, RecorderProcess
-from server.shm import SegmentNotFound, StateSegment
-
-from .waiting import wait_until
+from server.recording.recorder import Recorder, RecorderError, RecorderProcess
+from server.testing.replay import ReplayWriter
+from server.testing.waiting import wait_until
 
 
 def _name() -> str:

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control_core.references import (MAX_WAYPOINTS, Blend, ReferenceError, Sine, Step, Waypoints,
-                                     reference_from_dict)
+from control_core.references import MAX_WAYPOINTS, Blend, ReferenceError, Sine, Step, Waypoints, reference_from_dict
 
 REFS = {
     "sine": Sine(0.1592, 1.0, offset=0.05, phase_rad=0.3),

@@ -1,4 +1,4 @@
-"""Tests of server.report: metrics and figure of a recording, checked against the simulator."""
+"""Tests of server.analysis.report: metrics and figure of a recording, checked against the simulator."""
 
 from __future__ import annotations
 
@@ -12,17 +12,17 @@ import pytest
 
 from control_core.metrics import METRIC_NAMES, STEP_METRIC_NAMES, compute_metrics
 from control_core.scenario import PRESETS, SimResult, simulate
-from server.bench_recorder import ReplayWriter
-from server.mcap_io import RecordingWriter, summarize
-from server.plotting import plot_run
-from server.recorder import RecorderProcess
-from server.report import (
+from server.analysis.plotting import plot_run
+from server.analysis.report import (
     TITLE_METRICS,
     plot_report,
     records_from_sim,
     report,
     write_recording_from_sim,
 )
+from server.recording.mcap_io import RecordingWriter, summarize
+from server.recording.recorder import RecorderProcess
+from server.testing.replay import ReplayWriter
 
 from .image_checks import check_figure, read_png
 

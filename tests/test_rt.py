@@ -1,4 +1,4 @@
-"""Tests of the real-time helpers (server.rt) and the cyclictest wrapper (server.cyclictest)."""
+"""Tests of the real-time helpers (server.rt) and the cyclictest wrapper (server.bench.cyclictest)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from server.cyclictest import APT_PACKAGE, combine, parse_histogram, run_cyclictest
+from server.bench.cyclictest import APT_PACKAGE, combine, parse_histogram, run_cyclictest
 from server.rt import (
     CPU_LATENCY_DEVICE,
     LoopGc,
@@ -25,8 +25,7 @@ from server.rt import (
     configure_realtime,
     limit_cpu_latency,
 )
-
-from .waiting import wait_until
+from server.testing.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -388,7 +387,7 @@ def test_run_cyclictest_unprivileged_says_not_permitted() -> None:
     got = _run_in_child(
         """
         import json, os, resource
-        from server.cyclictest import run_cyclictest
+        from server.bench.cyclictest import run_cyclictest
         resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
         os.setgid(65534)
         os.setuid(65534)
@@ -402,7 +401,7 @@ def test_run_cyclictest_unprivileged_says_not_permitted() -> None:
 
 def test_control_process_cpu_latency_option() -> None:
     """test that --cpu-latency-us takes an integer or 'off' and refuses anything else."""
-    from server.control_process import _cpu_latency
+    from server.loop.control import _cpu_latency
 
     assert _cpu_latency("0") == 0 and _cpu_latency("50") == 50
     assert _cpu_latency("off") is None and _cpu_latency(" OFF ") is None

@@ -6,8 +6,8 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from server.app import Hub, create_app
-from server.serve import _is_loopback
+from server.api.app import Hub, create_app
+from server.api.serve import _is_loopback
 
 from .loop_helpers import control_process
 

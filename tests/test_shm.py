@@ -1,4 +1,4 @@
-"""Tests of the shared-memory layout and segment (server.layout, server.shm), with real processes."""
+"""Tests of the shared-memory layout and segment (server.protocol.layout, server.ipc.shm), with real processes."""
 
 from __future__ import annotations
 
@@ -17,7 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.layout import (
+from server.ipc.shm import (
+    CommandDecodeError,
+    LayoutMismatch,
+    RingOverrun,
+    SegmentBusy,
+    SegmentNotFound,
+    ShmError,
+    StateSegment,
+)
+from server.protocol.layout import (
     ACK_OK,
     ACK_SUPERSEDED,
     CMD_PAYLOAD_CAPACITY,
@@ -29,15 +38,6 @@ from server.layout import (
     WriterState,
     record_json_schema,
 )
-from server.shm import (
-    CommandDecodeError,
-    LayoutMismatch,
-    RingOverrun,
-    SegmentBusy,
-    SegmentNotFound,
-    ShmError,
-    StateSegment,
-)
 
 from .leakcheck_plugin import test_segment_name
 
@@ -45,8 +45,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 WRITER_SCRIPT = """
 import sys, time
-from server.layout import WriterState
-from server.shm import StateSegment
+from server.protocol.layout import WriterState
+from server.ipc.shm import StateSegment
 seg = StateSegment.create(sys.argv[1], capacity=int(sys.argv[2]))
 seg.set_state(WriterState.RUNNING)
 rec = seg.next_record()
@@ -303,7 +303,7 @@ def test_reader_process_exit_keeps_segment(name: str) -> None:
         reader = _python(
             """
             import sys
-            from server.shm import StateSegment
+            from server.ipc.shm import StateSegment
             seg = StateSegment.attach(sys.argv[1])
             print(int(seg.latest()["seq"]), flush=True)
             """,
@@ -495,7 +495,7 @@ def test_invalid_command_payload_raises_decode_error(name: str) -> None:
     """test that a payload that is valid JSON but not an object raises CommandDecodeError once."""
     with StateSegment.create(name, capacity=16) as seg:
         # a foreign client writing the block by hand, following the seqlock protocol
-        from server.shm import _C  # noqa: PLC0415 - the test plays a foreign client
+        from server.ipc.shm import _C  # noqa: PLC0415 - the test plays a foreign client
 
         data = b"[1, 2]"
         seg._buf[_C["payload"] : _C["payload"] + len(data)] = data  # noqa: SLF001
@@ -525,7 +525,7 @@ def test_wait_applied_with_loop_in_other_process(name: str) -> None:
     loop = _python(
         """
         import sys, time, json
-        from server.shm import StateSegment
+        from server.ipc.shm import StateSegment
         seg = StateSegment.create(sys.argv[1], capacity=16)
         print("ready", flush=True)
         t_end = time.monotonic() + 30
@@ -560,7 +560,7 @@ def test_concurrent_command_writers_never_tear(name: str) -> None:
     per_sender = 1500
     sender_code = """
         import sys
-        from server.shm import StateSegment
+        from server.ipc.shm import StateSegment
         seg = StateSegment.attach(sys.argv[1])
         k = int(sys.argv[2])
         print("ready", flush=True)

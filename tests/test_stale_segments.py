@@ -1,4 +1,4 @@
-"""Segments of crashed writers are removed at start (server.shm.remove_stale_segments, called by
+"""Segments of crashed writers are removed at start (server.ipc.shm.remove_stale_segments, called by
 `sealab serve` and `sealab control`), never a live or a foreign one; and the session's leak
 check (tests/leakcheck_plugin.py) fails a run that leaves a segment or a process behind.
 
@@ -26,15 +26,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.client import LoopClient
-from server.layout import HEADER_DTYPE, MAGIC, RING_OFFSET, WriterState
-from server.shm import (
+from server.ipc.client import LoopClient
+from server.ipc.shm import (
     CLEANUP_PREFIX_ENV,
     RemovedSegment,
     StateSegment,
     pid_alive,
     remove_stale_segments,
 )
+from server.protocol.layout import HEADER_DTYPE, MAGIC, RING_OFFSET, WriterState
+from server.testing.waiting import wait_until
 
 from .leakcheck_plugin import GRACE_ENV, TOKEN_ENV, segment_prefix, session_token
 from .loop_helpers import (
@@ -46,13 +47,12 @@ from .loop_helpers import (
     test_segment_name,
 )
 from .serve_helpers import serve, writer_pid
-from .waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
 WRITER = """
 import sys, time
-from server.shm import StateSegment
+from server.ipc.shm import StateSegment
 seg = StateSegment.create(sys.argv[1], capacity=16)
 seg.commit()
 while True:
@@ -362,7 +362,7 @@ def test_serve_helper_fails_naming_a_control_process_and_segment_left_behind(tmp
             proc.wait()
     msg = str(failure.value)
     assert "did not clean up" in msg and f"process {loop_pid} (" in msg and f"segment /dev/shm/{shm}" in msg, msg
-    assert "server.control_process" in msg, msg
+    assert "server.loop.control" in msg, msg
     assert not pid_alive(loop_pid) and not segment_exists(shm)
 
 

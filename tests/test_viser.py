@@ -1,9 +1,9 @@
 """The viser view and its proxy, wired as ``sealab serve`` wires them, on a real control process.
 
 The module shares one control process (its output in a file of the test's tmp folder), one
-real :class:`~server.app.Hub`, the view built by :meth:`ViserView.for_hub` (a GUI edit or a
+real :class:`~server.api.app.Hub`, the view built by :meth:`ViserView.for_hub` (a GUI edit or a
 drag goes through ``hub.command`` exactly as in ``sealab serve``) and the full app of
-:func:`~server.app.create_app` (REST API + the ``/viser`` proxy) in uvicorn.  Every command
+:func:`~server.api.app.create_app` (REST API + the ``/viser`` proxy) in uvicorn.  Every command
 the hub applies is logged (``hub.listeners``), so a test sees what the view really sent.
 
 Each test starts from a known state, asserted by the ``clean`` fixture: through the REST API
@@ -41,18 +41,18 @@ import viser
 import websockets
 import zstandard
 
-from server.app import Hub, create_app
-from server.viser_view import (
+from server.api.app import Hub, create_app
+from server.api.viser_view import (
     _UNSET,
     EDIT_HOLD_S,
     ViserView,
     _angle_about_joint,
     _quat_about_joint,
 )
-from tests.browser_helpers import sealab_server, warm_up
+from server.testing.browser import sealab_server, warm_up
+from server.testing.waiting import wait_until
 from tests.leakcheck_plugin import test_segment_name
 from tests.state_helpers import clean_status, ok
-from tests.waiting import wait_until
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 REPO = Path(__file__).resolve().parents[1]
@@ -190,7 +190,7 @@ def rig(tmp_path_factory) -> Iterator[Rig]:
     log_path = tmp / "control.log"
     shm = test_segment_name("viser")
     with open(log_path, "wb") as logf:
-        proc = subprocess.Popen([sys.executable, "-m", "server.control_process", "--shm", shm, "--backend", "sim"],
+        proc = subprocess.Popen([sys.executable, "-m", "server.loop.control", "--shm", shm, "--backend", "sim"],
                                 cwd=REPO, stdout=logf, stderr=subprocess.STDOUT)
     hub = view = server = thread = r = None
     try:
@@ -348,7 +348,7 @@ def test_proxy_relays_viser_version_refusal(rig, clean):
 
 def test_proxy_drops_share_url_requests():
     """test that a browser's request for a public share tunnel is not relayed to viser."""
-    from server.viser_proxy import _is_share_request
+    from server.api.viser_proxy import _is_share_request
 
     assert _is_share_request(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
     assert not _is_share_request(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "x",

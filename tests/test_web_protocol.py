@@ -1,7 +1,7 @@
 """The panel's JavaScript against the server's definitions, without a browser.
 
 - ``web/js/core/protocol.js`` (evaluated in node) holds the stream-frame header as one table;
-  it must equal the server's ``struct`` (``server.app._HEADER``, ``STREAM_MAGIC``), and its
+  it must equal the server's ``struct`` (``server.api.app._HEADER``, ``STREAM_MAGIC``), and its
   reader must decode a header the server packed.  Its list of stream-computed signals must
   be the server's (``Streamer.DERIVED``), and its catalogue built from ``GET /api/signals``.
 - ``web/js/panels/*.js`` import only ``../core/``; core imports only core (and the uPlot URL,
@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from server.app import _HEADER, STREAM_MAGIC, Streamer, create_app
-from server.layout import RECORD_FIELDS
+from server.api.app import _HEADER, STREAM_MAGIC, Streamer, create_app
+from server.protocol.layout import RECORD_FIELDS
 
 REPO = Path(__file__).resolve().parents[1]
 WEB = REPO / "web"

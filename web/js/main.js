@@ -134,7 +134,7 @@ setInterval(() => {
     `${st.ticksPerBucket || "–"} ticks/bucket · lost ${st.lost}`;
 }, 500);
 
-// for the browser tests and server/bench_panel.py
+// for the browser tests and server/bench/panel.py
 window.__sealab = {
   ring, plots, stream, controls, gains, reference, viser, lower, signals: catalogue,
   summary: () => ({ ...plots.summary(), stream: { ...stream.stats } }),

@@ -1,7 +1,7 @@
 // The contract with the server that the browser must know by heart: the binary stream-frame
 // header and the signals the stream computes itself.  No imports and no DOM, so that
 // tests/test_web_protocol.py can evaluate this file in node and hold it equal to the
-// server's definition (server/app.py: STREAM_MAGIC, _HEADER = struct.Struct("<4sIIIQQ")).
+// server's definition (server/api/app.py: STREAM_MAGIC, _HEADER = struct.Struct("<4sIIIQQ")).
 // Layout documented in docs/api.md "Live stream".
 
 /** Header of every binary frame of WebSocket /ws/stream: little-endian, fixed size. */
@@ -32,7 +32,7 @@ export function readHeader(dv) {
   return out;
 }
 
-/** Signals the stream computes per record (server/app.py Streamer.DERIVED) that GET
+/** Signals the stream computes per record (server/api/app.py Streamer.DERIVED) that GET
  * /api/signals does not list: name -> the two record fields it is the difference of.
  * Unit and meaning are taken from the server's description of those fields. */
 export const STREAM_DERIVED = Object.freeze({

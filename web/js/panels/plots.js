@@ -323,7 +323,7 @@ export class PlotPanel {
       .filter((d) => d.sigs.length > 0);
     this.plots = defs.map((d) => new Plot(d, container, this, signals));
     this.byId = Object.fromEntries(this.plots.map((p) => [p.def.id, p]));
-    // performance figures (read by the panel's status line, the tests and server/bench_panel.py)
+    // performance figures (read by the panel's status line, the tests and server/bench/panel.py)
     this.metrics = { fps: 0, drawMs: [], paintLatencyMs: [], redraws: 0, rafs: 0, redrawTimes: [], painted: [] };
     this.pendingArrival = null;   // arrival time (performance.now) of the oldest undrawn frame
     this.newestSeq = -1;          // seq of the last record of the newest frame received

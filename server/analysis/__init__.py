@@ -1,0 +1,1 @@
+"""Records and signals, metrics of recordings, reports, plots, sweeps."""

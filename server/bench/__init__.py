@@ -1,0 +1,1 @@
+"""Every benchmark (`sealab bench ...`); nothing imports this package."""

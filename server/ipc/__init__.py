@@ -1,0 +1,1 @@
+"""Shared memory between the control process and its readers, and the client API over it."""

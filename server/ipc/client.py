@@ -1,0 +1,103 @@
+"""Client side of the control process, used by the server and by tests and scripts.
+
+    with LoopClient.attach("sealab") as c:
+        c.command({"op": "preset", "name": "fig4b"})     # returns once applied
+        rec = c.latest()                                 # newest record (numpy void)
+        win = c.window(1000)                             # last 1000 records
+        c.alive()                                        # heartbeat within 100 ms?
+
+:meth:`LoopClient.command` raises :class:`CommandRejected` with the loop's message when the
+loop refuses a command (nothing of it was applied) and ``TimeoutError`` when the loop does not
+answer.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from server.ipc.shm import StateSegment
+from server.protocol.layout import ACK_OK, ACK_SUPERSEDED
+
+__all__ = ["LoopClient", "CommandRejected", "wait_for_segment"]
+
+
+class CommandRejected(ValueError):
+    """The control loop refused a command; ``status`` is its ack code, ``args[0]`` its message."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def wait_for_segment(name: str, timeout_s: float = 10.0) -> StateSegment:
+    """Attach to segment ``name`` once it exists and its writer runs; raises TimeoutError."""
+    deadline = time.monotonic() + timeout_s
+    last: Exception | None = None
+    while time.monotonic() < deadline:
+        try:
+            seg = StateSegment.attach(name)
+            if seg.write_count > 0 and seg.is_alive(0.5):
+                return seg
+            seg.close()
+        except Exception as exc:  # noqa: BLE001 - not there yet
+            last = exc
+        time.sleep(0.02)
+    raise TimeoutError(f"control process segment {name!r} not running after {timeout_s} s ({last})")
+
+
+class LoopClient:
+    """A reader of the state ring and a writer of commands."""
+
+    def __init__(self, segment: StateSegment) -> None:
+        self.seg = segment
+
+    @classmethod
+    def attach(cls, name: str, timeout_s: float = 10.0) -> LoopClient:
+        return cls(wait_for_segment(name, timeout_s))
+
+    def command(self, payload: dict[str, Any], timeout_s: float = 1.0) -> int:
+        """Send ``payload`` and wait until the loop applied it; return its version.
+
+        Raises :class:`CommandRejected` (refused, nothing applied), ``TimeoutError``."""
+        version = self.seg.send_command(payload)
+        status, message = self.seg.wait_applied(version, timeout_s)
+        if status == ACK_SUPERSEDED:
+            raise CommandRejected("another client's command replaced this one before the loop read it; retry",
+                                  status)
+        if status != ACK_OK:
+            raise CommandRejected(message, status)
+        return version
+
+    def latest(self) -> np.void | None:
+        """The newest state record (None before the first)."""
+        return self.seg.latest()
+
+    def window(self, n: int) -> np.ndarray:
+        """The newest ``n`` records (fewer if not written yet), oldest first."""
+        return self.seg.window(n)
+
+    def records_since_version(self, version: int, n_max: int | None = None) -> np.ndarray:
+        """Records from the first one that carries command ``version`` (or later) on."""
+        total = self.seg.write_count
+        win = self.seg.window(min(total, self.seg.capacity - 1))
+        idx = np.nonzero(win["cmd_version"] >= version)[0]
+        if idx.size == 0:
+            return win[:0]
+        out = win[idx[0]:]
+        return out if n_max is None else out[:n_max]
+
+    def alive(self, timeout_s: float = 0.1) -> bool:
+        """True while the control process's heartbeat is younger than ``timeout_s``."""
+        return self.seg.is_alive(timeout_s)
+
+    def close(self) -> None:
+        self.seg.close()
+
+    def __enter__(self) -> LoopClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

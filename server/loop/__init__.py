@@ -1,0 +1,1 @@
+"""The control process: the 2 kHz tick, command preparation and its worker, its entry point."""

@@ -1,0 +1,1 @@
+"""The contract between processes: record layout, modes, faults, command ops and ack codes, stream frame header, strict JSON."""

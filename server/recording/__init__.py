@@ -1,0 +1,1 @@
+"""Recordings: the MCAP format, writer, reader, recovery and the recorder process."""

@@ -1,0 +1,1 @@
+"""Fixtures shared by tests and benchmarks; production code never imports this package."""
