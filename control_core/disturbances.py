@@ -116,6 +116,15 @@ class TorqueStep(Disturbance):
     t0_s: float = 0.0
     t1_s: float = math.inf
 
+    def __post_init__(self) -> None:
+        for name in ("torque_Nm_value", "t0_s", "t1_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or \
+                    (math.isinf(v) and name != "t1_s"):
+                raise ValueError(f"TorqueStep.{name} must be a finite number, got {v!r}")
+        if self.t1_s <= self.t0_s:
+            raise ValueError("TorqueStep needs t1_s > t0_s")
+
     def torque_Nm(self, t_s: float) -> float:
         return self.torque_Nm_value if self.t0_s <= t_s < self.t1_s else 0.0
 

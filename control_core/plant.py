@@ -58,6 +58,14 @@ def zoh_discretize(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarra
     return e[:n, :n], e[:n, n:]
 
 
+def _check_finite(obj: object, *names: str) -> None:
+    """Raise ``ValueError`` unless each field ``names`` of ``obj`` is a finite number."""
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number, got {v!r}")
+
+
 class Environment:
     """What the link touches: a spring-damper (K_e N·m/rad, D_e N·m·s/rad) to an anchor.
 
@@ -90,6 +98,13 @@ class Wall(Environment):
     damping_Nms_rad: float = 2.0
     side: int = 1
 
+    def __post_init__(self) -> None:
+        _check_finite(self, "q_wall_rad", "stiffness_Nm_rad", "damping_Nms_rad")
+        if self.stiffness_Nm_rad <= 0 or self.damping_Nms_rad < 0:
+            raise ValueError("Wall: stiffness_Nm_rad > 0 and damping_Nms_rad >= 0")
+        if self.side not in (1, -1) or isinstance(self.side, bool):
+            raise ValueError(f"Wall.side must be 1 or -1, got {self.side!r}")
+
     def engagement(self, t_s: float, q_rad: float, q_dot_rad_s: float) -> tuple[float, float, float, float] | None:
         pen = (q_rad - self.q_wall_rad) * self.side
         if pen <= 0.0:
@@ -120,6 +135,21 @@ class Human(Environment):
     offset_rad: float = 0.0
     engaged: bool = True
     hold_rad: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_finite(self, "stiffness_Nm_rad", "damping_Nms_rad", "offset_rad")
+        if self.hold_rad is not None:
+            _check_finite(self, "hold_rad")
+        if self.stiffness_Nm_rad <= 0 or self.damping_Nms_rad < 0:
+            raise ValueError("Human: stiffness_Nm_rad > 0 and damping_Nms_rad >= 0")
+        if not isinstance(self.engaged, bool):
+            raise ValueError(f"Human.engaged must be true or false, got {self.engaged!r}")
+        sines = (self.amplitudes_rad, self.frequencies_hz, self.phases_rad)
+        if len({len(x) for x in sines}) != 1:
+            raise ValueError("Human: amplitudes_rad, frequencies_hz and phases_rad need the same length")
+        for name, values in zip(("amplitudes_rad", "frequencies_hz", "phases_rad"), sines):
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+                raise ValueError(f"Human.{name} must be finite numbers, got {values!r}")
 
     def target(self, t_s: float) -> tuple[float, float]:
         """Target angle (rad) and its velocity (rad/s) at ``t_s``."""

@@ -41,7 +41,7 @@ def environment_from_dict(d: dict[str, Any] | None) -> Environment:
                 if key in args:
                     args[key] = tuple(float(x) for x in args[key])
             return Human(**args)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise ParameterError(f"bad fields for a {kind!r} environment: {exc}") from None
     raise ParameterError(f"unknown environment type {kind!r}; known: free, wall, human")
 

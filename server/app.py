@@ -29,7 +29,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from control_core.limits import CHOICES, PARAM_LIMITS, check_updates
 from control_core.params import NominalModel, ParameterError
@@ -159,6 +159,31 @@ def _strict(obj: Any) -> Any:
     return obj
 
 
+_NON_FINITE = object()
+
+
+def non_finite_location(body: bytes) -> list[str | int] | None:
+    """Where the first NaN or infinity is in a JSON body (``NaN``, ``Infinity``, or a number
+    too large for a float), as a path of keys and indices; None if there is none or the body
+    is not JSON (the request's own parsing then answers)."""
+    if not body:
+        return None
+    try:
+        doc = json.loads(body, parse_constant=lambda _name: _NON_FINITE)
+    except (ValueError, RecursionError):
+        return None
+    stack: list[tuple[Any, list[str | int]]] = [(doc, [])]
+    while stack:
+        obj, path = stack.pop()
+        if obj is _NON_FINITE or (isinstance(obj, float) and not math.isfinite(obj)):
+            return path
+        if isinstance(obj, dict):
+            stack.extend((v, [*path, k]) for k, v in reversed(list(obj.items())))
+        elif isinstance(obj, list):
+            stack.extend((v, [*path, i]) for i, v in reversed(list(enumerate(obj))))
+    return None
+
+
 def record_to_dict(rec: np.void) -> dict[str, Any]:
     """A record as JSON-able ``{field: value}`` (NaN → None)."""
     out: dict[str, Any] = {}
@@ -171,6 +196,9 @@ def record_to_dict(rec: np.void) -> dict[str, Any]:
 # -- request / response models --------------------------------------------------------------
 
 class Model(BaseModel):
+    """A request body: unknown fields are refused; number fields are strict (``true`` or
+    ``"0.3"`` is not a number)."""
+
     model_config = ConfigDict(extra="forbid")
 
 
@@ -188,7 +216,7 @@ class ReferenceBody(Model):
 
 
 class PreviewBody(ReferenceBody):
-    duration_s: float | None = Field(None, gt=0, le=600, description="preview length, s")
+    duration_s: float | None = Field(None, gt=0, le=600, strict=True, description="preview length, s")
 
 
 class PresetBody(Model):
@@ -196,15 +224,194 @@ class PresetBody(Model):
 
 
 class WeightBody(Model):
-    weight_kg: float = Field(..., ge=0, le=10, allow_inf_nan=False)
+    weight_kg: float = Field(..., ge=0, le=10, allow_inf_nan=False, strict=True)
 
 
 class ResetBody(Model):
-    q0_rad: float = Field(0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    q0_rad: float = Field(0.0, ge=-math.pi, le=math.pi, allow_inf_nan=False, strict=True)
 
 
 class HumanBody(Model):
-    q_rad: float | None = Field(..., ge=-math.pi, le=math.pi, allow_inf_nan=False)
+    q_rad: float | None = Field(..., ge=-math.pi, le=math.pi, allow_inf_nan=False, strict=True)
+
+
+# -- response models ------------------------------------------------------------------------
+# They document each answer in the OpenAPI schema (``response_model=None``: the handlers'
+# dicts are sent as they are, not filtered); tests/test_fuzz.py checks every 2xx answer
+# against them, so the schema and the answers cannot drift apart.
+
+Scalar = float | int | bool | str
+
+
+class ErrorOut(Model):
+    detail: str = Field(..., description="what was refused and why")
+
+
+#: the error answers an operation may give (422 has FastAPI's field-level schema)
+ERROR_RESPONSES: dict[int, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "not a valid name, or a body that is not JSON"},
+    401: {"model": ErrorOut, "description": "a token is required (server started with one)"},
+    403: {"model": ErrorOut, "description": "cross-origin request refused"},
+    404: {"model": ErrorOut, "description": "no such item"},
+    409: {"model": ErrorOut, "description": "refused in the current state (a fault is latched, another panel "
+                                            "holds control, one already running, ...)"},
+    503: {"model": ErrorOut, "description": "the control process is not running or not ready"},
+}
+
+
+def api_doc(model: Any, *errors: int, mutating: bool = False, ok: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Route keyword arguments: ``model`` documents the 200 answer (or ``ok``, an OpenAPI
+    response object, e.g. for a file); ``errors`` (and, for a mutating call,
+    400/403/409/422/503) the error answers; 401 is on every ``/api`` route."""
+    codes = {401, *errors} | ({400, 403, 409, 422, 503} if mutating else set())
+    responses: dict[int | str, dict[str, Any]] = {200: ok or {"model": model, "description": "OK"}}
+    for code in sorted(codes):
+        if code == 422:
+            responses[422] = {"model": HTTPValidationErrorOut, "description": "invalid input (field-level)"}
+        else:
+            responses[code] = ERROR_RESPONSES[code]
+    return {"response_model": None, "responses": responses}
+
+
+class ValidationErrorOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class HTTPValidationErrorOut(BaseModel):
+    detail: list[ValidationErrorOut]
+
+
+class Out(BaseModel):
+    """A response body whose fields are all documented."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class FaultOut(Out):
+    bits: int = Field(..., description="latched fault bits (0: none)")
+    names: list[str]
+    reason: str
+
+
+class TimingOut(Out):
+    window_s: float
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_max_us: float
+    compute_p50_us: float
+    compute_p99_us: float
+    overruns: int
+    missed_window: int
+
+
+class NoTimingOut(Out):
+    """No records yet."""
+
+
+class PresetRunOut(Out):
+    name: str
+    t0_s: float = Field(..., description="loop time the preset started at, s")
+    seq0: int = Field(..., description="seq of its first record")
+
+
+class StatusOut(Out):
+    alive: bool
+    backend: str
+    tick_rate_hz: float
+    mode: Literal["idle", "position", "force"]
+    enabled: bool
+    fault: FaultOut
+    timing: TimingOut | NoTimingOut
+    cmd_version: int
+    t_s: float = Field(..., description="loop time of the newest record, s")
+    preset: PresetRunOut | None
+    rho_scale: float
+
+
+def _state_field(f: Any) -> tuple[Any, Any]:
+    kind = (float | None) if np.dtype(f.dtype).kind == "f" else int  # NaN is sent as null
+    return kind, Field(..., description=f"{f.doc} ({f.unit})" if f.unit else f.doc)
+
+
+#: ``GET /api/state``: every record field
+StateOut = create_model("StateOut", __base__=Out, **{f.name: _state_field(f) for f in RECORD_FIELDS})
+
+
+class SignalOut(Out):
+    name: str
+    unit: str
+    doc: str
+
+
+class LimitOut(Out):
+    min: float
+    max: float
+    step: float
+    unit: str
+    label: str
+    group: str
+    log: bool
+
+
+class ParamsOut(Out):
+    values: dict[str, Scalar]
+    limits: dict[str, LimitOut]
+    choices: dict[str, list[Scalar]]
+
+
+class ReferenceAppliedOut(Out):
+    applied: bool
+    kind: Literal["position", "force"]
+    reference: dict[str, Any]
+
+
+class PreviewOut(Out):
+    kind: Literal["position", "force"]
+    duration_s: float
+    t_s: list[float]
+    value: list[float]
+    velocity: list[float]
+    acceleration: list[float]
+    torque_Nm: list[float]
+    peak_velocity: float
+    peak_acceleration: float
+    peak_torque_Nm: float
+    warnings: list[str]
+
+
+class PresetOut(Out):
+    name: str
+    mode: Literal["position", "force"]
+    description: str
+    claim: str
+    duration_s: float
+
+
+class EnvironmentOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    type: Literal["free", "wall", "human"]
+
+
+class DisturbanceOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    type: str
+
+
+class SimOut(Out):
+    t_s: float = Field(..., description="simulated time, s")
+    weight_kg: float
+    environment: EnvironmentOut
+    disturbances: list[DisturbanceOut]
+
+
+class ControlOut(Out):
+    holder: str | None
+    since: float | None
+    you: str | None
+    you_hold: bool
 
 
 # -- the app --------------------------------------------------------------------------------
@@ -410,6 +617,15 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
                 refusal = app.state.lease.check(_client_id(request.headers.get("x-sealab-client")))
                 if refusal:
                     return JSONResponse(status_code=409, content={"detail": refusal})
+            ctype = request.headers.get("content-type", "")
+            if mutating and path.startswith("/api") and (not ctype or "json" in ctype):  # FastAPI reads both as JSON
+                # NaN and infinity are not JSON: refused in every body, also in free-form
+                # objects that no model types (environments, disturbances, settings)
+                where = non_finite_location(await request.body())
+                if where is not None:
+                    return JSONResponse(status_code=422, content={"detail": [{
+                        "loc": ["body", *where], "type": "value_error",
+                        "msg": "must be a finite number (NaN and infinity are not JSON)"}]})
             if token and path.startswith("/viser") and request.query_params.get("token"):
                 # the 3D view's own client loads assets and opens its websocket without the
                 # query string: hand it the token as a same-site cookie
@@ -429,23 +645,24 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         return JSONResponse(status_code=422, content={"detail": _strict(jsonable_encoder(exc.errors()))})
 
     # -- state ---------------------------------------------------------------------
-    @api.get("/status", tags=["state"], summary="mode, fault, loop timing")
+    @api.get("/status", tags=["state"], summary="mode, fault, loop timing", **api_doc(StatusOut))
     def get_status(h: HubDep) -> dict[str, Any]:
         return h.status()
 
-    @api.get("/state", tags=["state"], summary="the newest state record")
+    @api.get("/state", tags=["state"], summary="the newest state record", **api_doc(StateOut, 503))
     def get_state(h: HubDep) -> dict[str, Any]:
         rec = h.client.latest()
         if rec is None:
             raise HTTPException(503, "no sample yet")
         return record_to_dict(rec)
 
-    @api.get("/signals", tags=["state"], summary="the record fields, with units")
+    @api.get("/signals", tags=["state"], summary="the record fields, with units", **api_doc(list[SignalOut]))
     def get_signals() -> list[dict[str, str]]:
         return [{"name": f.name, "unit": f.unit, "doc": f.doc} for f in RECORD_FIELDS]
 
     # -- parameters ------------------------------------------------------------------
-    @api.get("/params", tags=["parameters"], summary="tunable parameters, their values and limits")
+    @api.get("/params", tags=["parameters"], summary="tunable parameters, their values and limits",
+             **api_doc(ParamsOut, 503))
     def get_params(h: HubDep) -> dict[str, Any]:
         cfg = h.loop_status()["config"]
         names = [*PARAM_LIMITS, *CHOICES]
@@ -453,7 +670,8 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
                 "limits": {k: v.to_dict() for k, v in PARAM_LIMITS.items()},
                 "choices": {k: list(v) for k, v in CHOICES.items()}}
 
-    @api.patch("/params", tags=["parameters"], summary="change parameters (all or nothing)")
+    @api.patch("/params", tags=["parameters"], summary="change parameters (all or nothing)",
+               **api_doc(ParamsOut, mutating=True))
     def patch_params(body: ParamsPatch, h: HubDep) -> dict[str, Any]:
         errors = check_updates(body.set)
         if errors:
@@ -463,49 +681,53 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         return get_params(h)
 
     # -- mode and safety -------------------------------------------------------------
-    @api.put("/mode", tags=["control"], summary="idle, position or force control")
+    @api.put("/mode", tags=["control"], summary="idle, position or force control", **api_doc(StatusOut, mutating=True))
     def put_mode(body: ModeBody, h: HubDep) -> dict[str, Any]:
         h.command({"op": "mode", "mode": body.mode}, loc=("body", "mode"))
         return h.status()
 
-    @api.post("/enable", tags=["control"])
+    @api.post("/enable", tags=["control"], summary="re-arm a disabled backend", **api_doc(StatusOut, mutating=True))
     def enable(h: HubDep) -> dict[str, Any]:
         h.command({"op": "enable"})
         return h.status()
 
-    @api.post("/disable", tags=["control"], summary="zero torque, no fault")
+    @api.post("/disable", tags=["control"], summary="zero torque, no fault", **api_doc(StatusOut, mutating=True))
     def disable(h: HubDep) -> dict[str, Any]:
         h.command({"op": "disable"})
         return h.status()
 
-    @api.post("/estop", tags=["control"], summary="emergency stop: latch a fault, zero torque")
+    @api.post("/estop", tags=["control"], summary="emergency stop: latch a fault, zero torque",
+              **api_doc(StatusOut, mutating=True))
     def estop(h: HubDep) -> dict[str, Any]:
         h.command({"op": "estop"})
         return h.status()
 
-    @api.post("/fault/clear", tags=["control"], summary="clear latched faults")
+    @api.post("/fault/clear", tags=["control"], summary="clear latched faults", **api_doc(StatusOut, mutating=True))
     def clear_fault(h: HubDep) -> dict[str, Any]:
         h.command({"op": "clear_fault"})
         return h.status()
 
     # -- reference -------------------------------------------------------------------
-    @api.put("/reference", tags=["reference"], summary="apply a reference (t = 0 is now)")
+    @api.put("/reference", tags=["reference"], summary="apply a reference (t = 0 is now)",
+             **api_doc(ReferenceAppliedOut, mutating=True))
     def put_reference(body: ReferenceBody, h: HubDep) -> dict[str, Any]:
         _validate_reference(body)
         h.command({"op": "reference", "kind": body.kind, "reference": body.reference}, loc=("body", "reference"))
         return {"applied": True, "kind": body.kind, "reference": body.reference}
 
-    @api.post("/reference/preview", tags=["reference"], summary="sample a reference, peaks and torque (not applied)")
+    @api.post("/reference/preview", tags=["reference"], summary="sample a reference, peaks and torque (not applied)",
+              **api_doc(PreviewOut, mutating=True))
     def post_preview(body: PreviewBody, h: HubDep) -> dict[str, Any]:
         return preview_reference(body, h.seg.read_status())
 
     # -- presets and simulator -----------------------------------------------------------
-    @api.get("/presets", tags=["presets"], summary="the paper's experiments")
+    @api.get("/presets", tags=["presets"], summary="the paper's experiments", **api_doc(list[PresetOut]))
     def get_presets() -> list[dict[str, Any]]:
         return [{"name": s.name, "mode": s.mode, "description": s.description, "claim": s.claim,
                  "duration_s": s.duration_s} for s in PRESETS.values()]
 
-    @api.post("/presets/{name}", tags=["presets"], summary="load a preset onto the live loop, starting now")
+    @api.post("/presets/{name}", tags=["presets"], summary="load a preset onto the live loop, starting now",
+              **api_doc(StatusOut, 404, mutating=True))
     def load_preset(name: str, h: HubDep, body: PresetBody | None = Body(None)) -> dict[str, Any]:
         if name not in PRESETS:
             raise HTTPException(404, f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
@@ -517,18 +739,19 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         h.command({"op": "sim", **op}, loc=loc)
         return h.loop_status().get("sim") or {}
 
-    @api.get("/sim", tags=["simulator"])
+    @api.get("/sim", tags=["simulator"], summary="the simulated actuator", **api_doc(SimOut, 409, 503))
     def get_sim(h: HubDep) -> dict[str, Any]:
         sim = h.loop_status().get("sim")
         if sim is None:
             raise HTTPException(409, "the backend is not a simulator")
         return sim
 
-    @api.put("/sim/weight", tags=["simulator"])
+    @api.put("/sim/weight", tags=["simulator"], summary="the weight on the link", **api_doc(SimOut, mutating=True))
     def put_weight(body: WeightBody, h: HubDep) -> dict[str, Any]:
         return _sim(h, {"action": "weight", "weight_kg": body.weight_kg})
 
-    @api.post("/sim/disturbances", tags=["simulator"], summary="inject a disturbance (times from now)")
+    @api.post("/sim/disturbances", tags=["simulator"], summary="inject a disturbance (times from now)",
+              **api_doc(SimOut, mutating=True))
     def post_disturbance(h: HubDep, disturbance: dict[str, Any] = Body(...)) -> dict[str, Any]:
         from control_core.disturbances import disturbance_from_dict
 
@@ -538,11 +761,13 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
             raise HTTPException(422, [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]) from None
         return _sim(h, {"action": "inject", "disturbance": disturbance})
 
-    @api.delete("/sim/disturbances", tags=["simulator"])
+    @api.delete("/sim/disturbances", tags=["simulator"], summary="remove every disturbance",
+                **api_doc(SimOut, mutating=True))
     def delete_disturbances(h: HubDep) -> dict[str, Any]:
         return _sim(h, {"action": "clear_disturbances"})
 
-    @api.put("/sim/environment", tags=["simulator"])
+    @api.put("/sim/environment", tags=["simulator"], summary="free motion, a wall or a human",
+             **api_doc(SimOut, mutating=True))
     def put_environment(h: HubDep, environment: dict[str, Any] = Body(...)) -> dict[str, Any]:
         from control_core.scenario import environment_from_dict
 
@@ -552,19 +777,22 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
             raise HTTPException(422, [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]) from None
         return _sim(h, {"action": "environment", "environment": environment})
 
-    @api.post("/sim/reset", tags=["simulator"], summary="put the simulated actuator at rest at an angle")
+    @api.post("/sim/reset", tags=["simulator"], summary="put the simulated actuator at rest at an angle",
+              **api_doc(SimOut, mutating=True))
     def post_sim_reset(body: ResetBody, h: HubDep) -> dict[str, Any]:
         return _sim(h, {"action": "reset", "q0_rad": body.q0_rad})
 
-    @api.put("/sim/human", tags=["simulator"], summary="hold the 'human' hand at an angle (null releases)")
+    @api.put("/sim/human", tags=["simulator"], summary="hold the 'human' hand at an angle (null releases)",
+             **api_doc(SimOut, mutating=True))
     def put_human(body: HumanBody, h: HubDep) -> dict[str, Any]:
         return _sim(h, {"action": "human_hold", "q_rad": body.q_rad})
 
-    @api.get("/control", tags=["control"], summary="which panel holds control")
+    @api.get("/control", tags=["control"], summary="which panel holds control", **api_doc(ControlOut))
     def get_control(request: Request) -> dict[str, Any]:
         return request.app.state.lease.describe(_client_id(request.headers.get("x-sealab-client")))
 
-    @api.post("/control/take", tags=["control"], summary="take control from another panel")
+    @api.post("/control/take", tags=["control"], summary="take control from another panel",
+              **api_doc(ControlOut, 403, 422))
     def take_control(request: Request) -> dict[str, Any]:
         client = _client_id(request.headers.get("x-sealab-client"))
         if client is None:
@@ -573,7 +801,7 @@ def create_app(hub: Hub, *, viser_port: int | None = None, web_dir: Path = WEB_D
         request.app.state.lease.take(client)
         return request.app.state.lease.describe(client)
 
-    @api.post("/control/release", tags=["control"], summary="give control up")
+    @api.post("/control/release", tags=["control"], summary="give control up", **api_doc(ControlOut, 403, 422))
     def release_control(request: Request) -> dict[str, Any]:
         client = _client_id(request.headers.get("x-sealab-client"))
         if client is not None:

@@ -40,11 +40,11 @@ class ExperimentSpec(BaseModel):
     disturbances: list[dict[str, Any]] = Field(default_factory=list, max_length=32,
                                                description="disturbance schedule (times from the start)")
     environment: dict[str, Any] | None = None
-    duration_s: float | None = Field(None, gt=0, le=3600, allow_inf_nan=False)
-    record: bool = True
+    duration_s: float | None = Field(None, gt=0, le=3600, allow_inf_nan=False, strict=True)
+    record: bool = Field(True, strict=True)
     name: str | None = Field(None, max_length=200, description="recording name (default: preset or 'experiment')")
     notes: str = Field("", max_length=10_000)
-    wait: bool = Field(True, description="answer when done (else at once, poll GET /api/experiments/{id})")
+    wait: bool = Field(True, strict=True, description="answer when done (else at once, poll GET /api/experiments/{id})")
 
     def scenario(self) -> Scenario:
         """The scenario to run; raises ParameterError/KeyError naming the problem."""
@@ -79,10 +79,16 @@ class ExperimentRunner:
         self._busy = threading.Lock()
 
     def submit(self, spec: ExperimentSpec) -> dict[str, Any]:
-        """Validate and start ``spec``; raises ParameterError/KeyError (bad), RuntimeError (busy)."""
+        """Validate and start ``spec``; raises ParameterError/KeyError (bad), RuntimeError (a
+        fault is latched, or another experiment is running)."""
         scn = spec.scenario()
         if spec.record is False and scn.duration_s > 30:
             raise ParameterError("without a recording an experiment can last at most 30 s (the ring's length)")
+        fault = int(self.hub.seg.fault)
+        if fault:
+            from server.control_process import fault_names
+
+            raise RuntimeError(f"refused: fault latched ({', '.join(fault_names(fault))}); clear it first")
         if not self._busy.acquire(blocking=False):
             raise RuntimeError("an experiment is already running")
         run_id = f"{next(self._order):04d}-{uuid.uuid4().hex[:6]}"
@@ -127,8 +133,10 @@ class ExperimentRunner:
                 run["metrics"] = rep["metrics"]
                 run["samples"], run["drops"] = rep.get("samples"), rep.get("drops")
             else:
-                win = seg.window(min(seg.write_count - seq0, seg.capacity - 1))
-                recs = win[(win["seq"] >= seq0) & (win["seq"] < seq0 + n_total)]
+                # the records from seq0 on (a window sized by an earlier write count would
+                # miss the first ones the loop wrote meanwhile)
+                recs = seg.since(seq0 - 1, max_records=n_total).records
+                recs = recs[(recs["seq"] >= seq0) & (recs["seq"] < seq0 + n_total)]
                 run["metrics"] = metrics_from_records(recs, scn)
                 run["samples"], run["drops"] = int(recs.size), int(n_total - recs.size)
             run["metrics"] = {k: (v if isinstance(v, float) and math.isfinite(v) else None) for k, v in run["metrics"].items()}
@@ -136,7 +144,10 @@ class ExperimentRunner:
             run["progress"] = 1.0
         except Exception as exc:  # noqa: BLE001 - reported through the API
             run["state"] = "failed"
-            run["error"] = getattr(exc, "detail", None) or str(exc)
+            detail = getattr(exc, "detail", None)  # an HTTPException from the hub: text or field errors
+            if isinstance(detail, list):
+                detail = "; ".join(str(d.get("msg", d)) if isinstance(d, dict) else str(d) for d in detail)
+            run["error"] = str(detail or exc)
             if self.recordings.active is not None and run.get("recording") == self.recordings.active_name:
                 try:
                     self.recordings.stop()
@@ -153,6 +164,26 @@ class ExperimentRunner:
         return self.runs[run_id]
 
 
+class RunOut(BaseModel):
+    """One experiment run."""
+
+    model_config = ConfigDict(extra="forbid")
+    id: str
+    state: Literal["starting", "running", "done", "failed"]
+    progress: float = Field(..., ge=0, le=1, description="fraction of the duration run")
+    preset: str | None
+    name: str
+    duration_s: float
+    mode: Literal["position", "force"]
+    metrics: dict[str, float | None] | None = Field(..., description="as `sealab sim --json` (when done)")
+    recording: str | None
+    error: str | None
+    started_at: float = Field(..., description="s since the epoch")
+    finished_at: float | None
+    samples: int | None = None
+    drops: int | None = None
+
+
 def get_runner(request: Request) -> ExperimentRunner:
     return request.app.state.experiments
 
@@ -165,9 +196,12 @@ def _public(run: dict[str, Any]) -> dict[str, Any]:
 
 
 def experiments_router() -> APIRouter:
+    from server.app import api_doc
+
     r = APIRouter(prefix="/api/experiments", tags=["experiments"])
 
-    @r.post("", summary="run an experiment on the live loop (records it; returns its metrics)")
+    @r.post("", summary="run an experiment on the live loop (records it; returns its metrics)",
+            **api_doc(RunOut, mutating=True))
     def post_experiment(spec: ExperimentSpec, runner: RunDep) -> dict[str, Any]:
         try:
             run = runner.submit(spec)
@@ -182,11 +216,11 @@ def experiments_router() -> APIRouter:
             run = runner.wait(run["id"], timeout_s=run["duration_s"] + 60)
         return _public(run)
 
-    @r.get("", summary="all runs of this server, newest first")
+    @r.get("", summary="all runs of this server, newest first", **api_doc(list[RunOut]))
     def list_experiments(runner: RunDep) -> list[dict[str, Any]]:
         return [_public(r) for r in sorted(runner.runs.values(), key=lambda r: r["id"], reverse=True)]
 
-    @r.get("/{run_id}", summary="one run: state, progress, metrics")
+    @r.get("/{run_id}", summary="one run: state, progress, metrics", **api_doc(RunOut, 404))
     def get_experiment(run_id: str, runner: RunDep) -> dict[str, Any]:
         run = runner.runs.get(run_id)
         if run is None:

@@ -182,6 +182,48 @@ class AnnotationBody(BaseModel):
     text: str = Field(..., min_length=1, max_length=10_000)
 
 
+class RecordingInfoOut(BaseModel):
+    """One file of ``GET /api/recordings``."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    size_bytes: int
+    modified: float = Field(..., description="modification time, s since the epoch")
+    recording: bool = Field(..., description="being recorded now")
+    samples: int | None = None
+    drops: int | None = None
+    duration_s: float | None = None
+    notes: str | None = None
+    title: str | None = None
+    error: str | None = Field(None, description="why the file could not be read")
+
+
+class RecordingListOut(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    active: str | None = Field(..., description="the file being recorded, if any")
+    recordings: list[RecordingInfoOut]
+
+
+class RecordingOut(BaseModel):
+    """A recording started or stopped, with the recorder's figures."""
+
+    model_config = ConfigDict(extra="allow")
+    name: str
+    recording: bool
+    samples: int | None = None
+    drops: int | None = None
+
+
+class AnnotatedOut(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    ok: bool
+
+
+class DeletedOut(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    deleted: str
+
+
 def get_recordings(request: Request) -> RecordingManager:
     return request.app.state.recordings
 
@@ -190,13 +232,15 @@ RecDep = Annotated[RecordingManager, Depends(get_recordings)]
 
 
 def recordings_router() -> APIRouter:
+    from server.app import api_doc
+
     r = APIRouter(prefix="/api/recordings", tags=["recordings"])
 
-    @r.get("", summary="list recordings (size, duration, samples, drops)")
+    @r.get("", summary="list recordings (size, duration, samples, drops)", **api_doc(RecordingListOut))
     def list_recordings(m: RecDep) -> dict[str, Any]:
         return {"active": m.active_name, "recordings": m.list()}
 
-    @r.post("/start", summary="start recording every sample")
+    @r.post("/start", summary="start recording every sample", **api_doc(RecordingOut, mutating=True))
     def start(body: StartBody, m: RecDep) -> dict[str, Any]:
         try:
             return m.start(body.name, body.notes)
@@ -205,21 +249,25 @@ def recordings_router() -> APIRouter:
         except RuntimeError as exc:
             raise HTTPException(409, str(exc)) from None
 
-    @r.post("/stop", summary="stop the running recording")
+    @r.post("/stop", summary="stop the running recording", **api_doc(RecordingOut, mutating=True))
     def stop(m: RecDep) -> dict[str, Any]:
         try:
             return m.stop()
         except RuntimeError as exc:
             raise HTTPException(409, str(exc)) from None
 
-    @r.post("/annotate", summary="add a note to the running recording")
+    @r.post("/annotate", summary="add a note to the running recording", **api_doc(AnnotatedOut, mutating=True))
     def annotate(body: AnnotationBody, m: RecDep) -> dict[str, Any]:
         if m.active is None:
             raise HTTPException(409, "not recording")
         m.log_event("annotation", {"text": body.text, "wall_time_s": time.time()})
         return {"ok": True}
 
-    @r.get("/{filename}", summary="download a recording (streamed)")
+    mcap_file = {"description": "the MCAP file",
+                 "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}
+
+    @r.get("/{filename}", summary="download a recording (streamed)", response_class=FileResponse,
+           **api_doc(None, 400, 404, ok=mcap_file))
     def download(filename: str, m: RecDep) -> FileResponse:
         try:
             p = m.path_of(filename)
@@ -229,7 +277,7 @@ def recordings_router() -> APIRouter:
             raise HTTPException(404, f"no recording {filename!r}")
         return FileResponse(p, media_type="application/octet-stream", filename=p.name)
 
-    @r.delete("/{filename}", summary="delete a recording")
+    @r.delete("/{filename}", summary="delete a recording", **api_doc(DeletedOut, 400, 404, mutating=True))
     def delete(filename: str, m: RecDep) -> dict[str, Any]:
         try:
             m.delete(filename)
