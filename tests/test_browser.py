@@ -27,7 +27,8 @@ from server.testing.browser import (
 from server.testing.waiting import wait_until
 from tests.state_helpers import clean_status, ok
 
-pytestmark = pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
 
 HANG_RAD = -math.pi / 2  #: the link hanging straight down: at rest with zero torque (idle)
 WAIT_S = 30.0  #: timeout of a wait for the page or the loop, s (generous: the machine may be loaded)

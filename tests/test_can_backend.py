@@ -521,6 +521,7 @@ RELATIVE_TOL = {"rms_error": 0.025, "max_error": 0.04, "rms_error_quiet": 0.025,
                 "torque_tv": 0.01, "peak_torque": 0.01}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["fig4b", "fig6a"])
 def test_presets_over_emulated_can_match_the_simulator(name: str) -> None:
     """test that a preset run by the real control loop over the emulated CAN device reaches the simulator's metrics, with no frame missing."""

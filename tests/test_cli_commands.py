@@ -242,6 +242,7 @@ def test_report_json_gives_the_simulated_metrics(tmp_path: Path, fig4c_run: SimR
     assert rep["fs_hz"] == 2000.0 and rep["t0_s"] == 0.0 and rep["warnings"] == []
 
 
+@pytest.mark.slow
 def test_report_text_and_figure(tmp_path: Path, fig4c_run: SimResult) -> None:
     """test that `sealab report F --plot P` prints a summary line and every metric, and draws
     the experiment: four panels, both estimates, the disturbance window shaded at 4–5.5 s"""
@@ -313,6 +314,7 @@ def _torn_recording(path: Path, recs: np.ndarray, config: dict[str, Any]) -> tup
     return kept, size
 
 
+@pytest.mark.slow
 def test_recover_turns_a_torn_recording_into_a_valid_file(tmp_path: Path) -> None:
     """test that `sealab recover F --json` of a recording cut off mid-chunk writes
     F.recovered.mcap, an indexed MCAP file the mcap reader opens, holding every sample of the
@@ -429,6 +431,7 @@ def test_control_runs_a_loop_a_client_commands_and_stops_on_sigterm(tmp_path: Pa
         assert not (SHM / name).exists(), f"segment {name} left behind\n{proc}"
 
 
+@pytest.mark.slow
 def test_control_stops_after_its_duration_and_refuses_bad_options(tmp_path: Path) -> None:
     """test that `sealab control --duration 1` exits 0 by itself and removes its segment, and
     that a bad --cpu-latency-us is refused before anything starts"""

@@ -91,6 +91,7 @@ def test_list_prints_one_line_per_preset(tmp_path: Path) -> None:
         assert ln.split(None, 2)[1:] == [scn.mode, scn.description], ln
 
 
+@pytest.mark.slow
 def test_sim_json_equals_the_simulator(tmp_path: Path) -> None:
     """test that `sealab sim PRESET --json` prints the preset, its parameters and the metrics the
     simulator computes for the same settings, step metrics included for a step"""
@@ -140,6 +141,7 @@ def test_sim_text_prints_claim_speed_and_metrics(tmp_path: Path) -> None:
     assert shown["rms_error"][1] == "N·m" and shown["torque_tv"][1] == "N·m/s"
 
 
+@pytest.mark.slow
 def test_sim_plot_draws_the_four_panels(tmp_path: Path) -> None:
     """test that --plot draws the four-panel figure: reference and response, error, motor
     torque and the estimate, each trace across the whole run, under a title"""
@@ -151,6 +153,7 @@ def test_sim_plot_draws_the_four_panels(tmp_path: Path) -> None:
     assert info["colours"] == ["C0", "C2", "C3", "C4"], info  # one colour per trace, no others
 
 
+@pytest.mark.slow
 def test_sim_plot_shades_the_disturbance_window(tmp_path: Path) -> None:
     """test that the figure of a position run shades its disturbance window at the right times
     (4–5.5 s of a 6 s run) in every panel, with both estimates drawn"""
@@ -174,6 +177,7 @@ def test_sim_plot_shades_the_disturbance_window(tmp_path: Path) -> None:
         assert shaded_fraction(region) == pytest.approx((cols.max() - cols.min() + 1) / region.shape[1], abs=0.01)
 
 
+@pytest.mark.slow
 def test_sim_plot_of_a_run_ending_before_the_window_keeps_its_time_axis(tmp_path: Path) -> None:
     """test that a 2 s fig4c run (window at 13–19 s) is drawn over its own 2 s, unshaded"""
     path = tmp_path / "short.png"
@@ -203,6 +207,7 @@ def test_bad_settings_are_refused_with_a_message(tmp_path: Path, capsys: pytest.
         assert got.out == "", (args, got.out)  # nothing ran
 
 
+@pytest.mark.slow
 def test_sweep_runs_every_combination_with_progress(tmp_path: Path) -> None:
     """test that a sweep runs the product of the values, each run's metrics those of the
     simulator for its settings, shows progress, and prints them as a table"""

@@ -21,6 +21,7 @@ from server.testing.waiting import wait_until
 from .loop_helpers import control_process, output_tail, popen_logged, segment_exists, stop_process
 
 
+@pytest.mark.slow
 def test_preset_in_the_real_process_matches_sealab_sim():
     """test that fig4b run by the control process in real time reaches the metrics of `sealab sim fig4b`
 

@@ -25,6 +25,7 @@ def _control_pid(shm: str) -> int:
         seg.close()
 
 
+@pytest.mark.slow
 def test_killed_server_leaves_the_loop_running_and_a_restart_reattaches(tmp_path):
     """test that kill -9 of the server keeps the loop running, a new server reattaches and shows its state, and the interrupted recording is readable"""
     with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
@@ -77,6 +78,7 @@ def test_killed_server_leaves_the_loop_running_and_a_restart_reattaches(tmp_path
         assert records.size > 2000
 
 
+@pytest.mark.slow
 def test_killed_control_process_is_shown_and_commands_refused(tmp_path):
     """test that after kill -9 of the control process the stream reports it within 200 ms and commands get 503"""
     from websockets.sync.client import connect
@@ -110,6 +112,7 @@ def test_killed_control_process_is_shown_and_commands_refused(tmp_path):
     assert f"sealab serve: removed stale shared memory {shm!r}" in log and f"writer pid {pid} is dead" in log, log
 
 
+@pytest.mark.slow
 def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the_segment(tmp_path):
     """test that `sealab serve` stopped by SIGTERM exits 0 after stopping the control process and the recorder it started and removing the segment"""
     shm = test_segment_name("sigterm")
@@ -221,6 +224,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs a CPU besides the loop's")
 def test_server_threads_and_recorder_keep_off_the_loop_cpu(tmp_path):
     """test that the control process is alone on its CPU: the server's threads and the recorder

@@ -220,6 +220,7 @@ def test_feedback_missing_too_long_latches_backend_timeout() -> None:
         start_tracking(lp)
 
 
+@pytest.mark.slow
 def test_a_burst_of_lost_can_answers_latches_backend_io_and_disables_the_device() -> None:
     """test that over the emulated CAN device the loop holds the torque through lost answers, and max_missed in a row latch BACKEND_IO with the device disabled at zero torque"""
     from hardware.can_backend import EmulatedCanBackend
@@ -434,6 +435,7 @@ def test_real_time_run_latches_a_failing_read_and_keeps_running() -> None:
 # -- fig4a's ρ schedule ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fig4a_rho_schedule_runs_inside_the_loop() -> None:
     """test that fig4a run by the loop raises rho_scale ×20 over 9–14 s (loop, status and records), reproducing `sealab sim fig4a`"""
     scn = PRESETS["fig4a"]

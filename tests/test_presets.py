@@ -20,6 +20,7 @@ def _rms(x):
     return float(np.sqrt(np.mean(np.square(x))))
 
 
+@pytest.mark.slow
 def test_fig4a_conventional_fails_at_low_rho_and_chatters_at_high_rho(preset_result):
     """test that conventional SMC does not track at low ρ, tracks after ρ is raised, and then chatters more than the proposed controller"""
     a, b = preset_result("fig4a"), preset_result("fig4b")
@@ -43,6 +44,7 @@ def test_fig4b_proposed_tracks_accurately_with_low_chattering(preset_result):
     assert m["hf_torque_rms"] < 0.4
 
 
+@pytest.mark.slow
 def test_fig4c_step_tracked_and_disturbance_rejected(preset_result):
     """test that the step is reached without overshoot and the random torque moves the link by only a few mrad"""
     r = preset_result("fig4c")
@@ -54,6 +56,7 @@ def test_fig4c_step_tracked_and_disturbance_rejected(preset_result):
     assert m["rms_error_window"] < 0.012
 
 
+@pytest.mark.slow
 def test_fig5_larger_epsilon_worse_accuracy_similar_chattering(preset_result):
     """test that Quasi-SMC with ε = 0.1 tracks worse than with ε = 0.001 at similar control fluctuation"""
     a, b = preset_result("fig5a").metrics(), preset_result("fig5b").metrics()
@@ -62,6 +65,7 @@ def test_fig5_larger_epsilon_worse_accuracy_similar_chattering(preset_result):
     assert 0.67 < a["hf_torque_rms"] / b["hf_torque_rms"] < 1.5
 
 
+@pytest.mark.slow
 def test_fig5c_continuous_smc_tracks_better_and_is_noisier(preset_result):
     """test that Continuous-SMC tracks better than both Quasi-SMC runs and has more high-frequency torque"""
     a, b, c = (preset_result(n).metrics() for n in ("fig5a", "fig5b", "fig5c"))
@@ -70,6 +74,7 @@ def test_fig5c_continuous_smc_tracks_better_and_is_noisier(preset_result):
     assert c["hf_torque_rms"] > 1.3 * b["hf_torque_rms"]
 
 
+@pytest.mark.slow
 def test_fig6a_force_tracked_accurately_without_chattering(preset_result):
     """test that the spring torque tracks 2 + sin(2πt) N·m against the wall; what remains is the stiffness mismatch"""
     r = preset_result("fig6a")
@@ -98,6 +103,7 @@ def test_fig6b_force_regulated_after_contact(preset_result):
     assert np.std(s["tau_s_true_Nm"][late]) < 0.05
 
 
+@pytest.mark.slow
 def test_fig6c_link_moves_freely_with_small_spring_torque(preset_result):
     """test that under zero-force control the human moves the link by tenths of a rad while the spring torque stays small"""
     r = preset_result("fig6c")

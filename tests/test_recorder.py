@@ -115,6 +115,7 @@ def test_schemas_follow_record_fields() -> None:
     assert [f["name"] for f in block_schema()["x-sealab-fields"]] == names
 
 
+@pytest.mark.slow
 def test_recording_round_trips_every_sample(tmp_path: Path) -> None:
     """test that a 3 s recording of a 2 kHz writer process holds every record, in order, exact."""
     want = _deterministic_records(6000)
@@ -258,6 +259,7 @@ def test_log_event_rejects_bad_input(tmp_path: Path) -> None:
         Recorder("unused", tmp_path / "y.mcap", flush_interval_s=1.0)
 
 
+@pytest.mark.slow
 def test_subprocess_recorder_stops_cleanly(tmp_path: Path) -> None:
     """test that the subprocess form logs stdin events and closes a valid file on SIGTERM and EOF."""
     want = _deterministic_records(3000)
@@ -299,6 +301,7 @@ def test_subprocess_recorder_reports_missing_segment(tmp_path: Path) -> None:
         rp.start()
 
 
+@pytest.mark.slow
 def test_recover_after_kill_keeps_everything_flushed(tmp_path: Path) -> None:
     """test that recover() of a SIGKILLed recorder is a valid indexed file holding, exactly,
     every record (and event) the recorder had flushed before the kill.

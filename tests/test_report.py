@@ -49,6 +49,7 @@ def _assert_metrics_match(got: dict[str, float], want: dict[str, float], *, rel:
             assert v == pytest.approx(w, rel=rel, abs=1e-12), k
 
 
+@pytest.mark.slow
 def test_report_of_recorded_preset_matches_simulation(tmp_path: Path) -> None:
     """test that report() of a preset replayed through the ring and the recorder process gives SimResult.metrics()."""
     result = _short_fig4c()
@@ -133,6 +134,7 @@ def test_report_reads_the_control_process_config_shape(tmp_path: Path) -> None:
     _assert_metrics_match(rep["metrics"], result.metrics(), rel=1e-3, time_abs_s=TICK_S)
 
 
+@pytest.mark.slow
 def test_plot_report_draws_the_figure(tmp_path: Path) -> None:
     """test that plot_report() draws the recording's experiment (not its idle lead-in): the
     four panels with the force response and reference, error, torque and estimate over the

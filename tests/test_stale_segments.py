@@ -334,11 +334,13 @@ def _sealab_serve(recordings: Path) -> Iterator[Callable[[], str]]:
         yield proc.log_path.read_text
 
 
+@pytest.mark.slow
 def test_control_start_removes_the_segment_of_a_sigkilled_control_process():
     """test that `sealab control` at start removes the segment a SIGKILLed control process left and says so, and keeps a live writer's segment and a foreign file"""
     _check_start_up_clean_up("sealab control", _sealab_control)
 
 
+@pytest.mark.slow
 def test_serve_start_removes_the_segment_of_a_sigkilled_control_process(tmp_path):
     """test that `sealab serve` at start removes the segment a SIGKILLed control process left and says so (before its control process starts), and keeps a live writer's segment and a foreign file"""
     logs: list[str] = []
@@ -353,6 +355,7 @@ def test_serve_start_removes_the_segment_of_a_sigkilled_control_process(tmp_path
     assert "sealab control: removed" not in logs[-1]  # the server's clean-up ran first, the loop found nothing
 
 
+@pytest.mark.slow
 def test_serve_helper_fails_naming_a_control_process_and_segment_left_behind(tmp_path):
     """test that serve() does not hide a loop left running (here the server was SIGKILLed, so nobody stopped it): it fails naming the process and the segment, and removes them only then"""
     with pytest.raises(AssertionError) as failure:
@@ -366,6 +369,7 @@ def test_serve_helper_fails_naming_a_control_process_and_segment_left_behind(tmp
     assert not pid_alive(loop_pid) and not segment_exists(shm)
 
 
+@pytest.mark.slow
 def test_serve_helper_with_keep_loop_stops_the_kept_loop_itself(tmp_path):
     """test that with --keep-loop the loop outlives the server (serve() checks it) and that serve() then stops it by SIGTERM, leaving nothing"""
     with serve("--no-viser", "--keep-loop", recordings=str(tmp_path)) as (proc, _api, shm, _port):
@@ -427,6 +431,7 @@ def _run_inner_session(tmp_path: Path, code: str) -> subprocess.CompletedProcess
                           check=False, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path):
     """test that a session whose test leaves a segment, a child process and an orphaned grandchild fails (exit 1) with each named and traced to the test, and that they are removed afterwards"""
     out = _run_inner_session(tmp_path, INNER_LEAKY)
@@ -452,6 +457,7 @@ def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path)
                     os.kill(int(pid), signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_leak_check_passes_a_tidy_session_and_ignores_what_is_not_its_own(tmp_path):
     """test that a session that removes what it made passes, and that another session's segment and process (this one's) are not counted as its leaks"""
     mine = test_segment_name("other-session")

@@ -303,6 +303,7 @@ def test_proxy_redirects_the_bare_prefix(rig, clean):
     assert r.status_code == 307 and r.headers["location"] == "/viser/?darkMode"
 
 
+@pytest.mark.slow
 def test_proxy_websocket_relays_live_link_angles(rig, clean):
     """test that a WebSocket at /viser (where the page connects) gets viser's scene and GUI, then
     link orientation updates that are the loop's q from shared memory, following a sine."""
@@ -380,6 +381,7 @@ def _record(rig: Rig, seq: int) -> np.void:
     return rec[0]
 
 
+@pytest.mark.slow
 def test_link_orientation_follows_q(rig, clean):
     """test that the link node's orientation is the loop's q (holding, then tracking a sine)."""
     c = rig.client
@@ -558,6 +560,7 @@ def test_angle_helpers_round_trip():
         assert _angle_about_joint(_quat_about_joint(a)) == pytest.approx(a, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_view_thread_is_cheap(rig, clean):
     """test that the refresh thread runs at 30 Hz using well under a core (its CPU time is printed)."""
     s = rig.view.stats
@@ -570,6 +573,7 @@ def test_view_thread_is_cheap(rig, clean):
     assert s.errors == 0, rig.view.last_error
 
 
+@pytest.mark.slow
 def test_sealab_serve_checks_3d_view_edits_like_the_api(tmp_path):
     """test that in a real ``sealab serve`` an edit in the 3D view beyond PARAM_LIMITS is
     refused and shown (the loop keeps its value, read back through the REST API) and a valid
