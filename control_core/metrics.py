@@ -91,7 +91,8 @@ def compute_metrics(t: np.ndarray, error: np.ndarray, tau_Nm: np.ndarray, satura
         "rms_error_window": math.nan,
         "rms_error_quiet": math.nan,
         "hf_torque_rms": hf_rms(tau[sel], fs_hz),
-        "torque_tv": float(np.sum(np.abs(np.diff(tau[sel]))) / max(t[sel][-1] - t[sel][0], 1e-12)) if e.size > 1 else math.nan,
+        "torque_tv": (float(np.sum(np.abs(np.diff(tau[sel]))) / max(t[sel][-1] - t[sel][0], 1e-12))
+                      if e.size > 1 else math.nan),
         "peak_torque": float(np.max(np.abs(tau[sel]))) if e.size else math.nan,
         "saturated_fraction": float(np.mean(sat[sel])) if e.size else math.nan,
     }

@@ -247,14 +247,14 @@ def _decode(kind: FrameKind, data: bytes | bytearray) -> dict[str, float | int]:
         raise ProtocolError(f"{msg.name} must be {msg.length} bytes, got {len(data)}")
     try:
         return msg.decode(bytes(data), decode_choices=False)  # type: ignore[return-value]
-    except Exception as exc:  # noqa: BLE001 - cantools raises several types
+    except Exception as exc:  # cantools raises several types
         raise ProtocolError(f"cannot decode {msg.name}: {exc}") from exc
 
 
 def _encode(kind: FrameKind, values: dict[str, float | int]) -> bytes:
     try:
         return bytes(_message(kind).encode(values, strict=False))
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # cantools raises several types
         raise ProtocolError(f"cannot encode {_MESSAGE_NAMES[kind]}: {exc}") from exc
 
 

@@ -296,7 +296,7 @@ class EmulatedSeaDevice:
         return self.sim.plant_params
 
     @property
-    def plant(self):  # noqa: ANN201 - control_core.plant.Plant
+    def plant(self):  # -> control_core.plant.Plant
         return self.sim.plant
 
     @property
@@ -576,7 +576,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bitrate", type=int, default=1_000_000)
     p.add_argument("--tick-rate", type=float, default=2000.0)
     p.add_argument("--status-interval", type=float, default=0.005, help="s between status lines")
-    p.add_argument("--rt-priority", type=int, default=70, help="SCHED_FIFO priority where permitted (firmware is real-time)")
+    p.add_argument("--rt-priority", type=int, default=70,
+                   help="SCHED_FIFO priority where permitted (firmware is real-time)")
     p.add_argument("--cpu", type=int, default=0, help="CPU to run on (the control loop takes the last one)")
     args = p.parse_args(argv)
     import os

@@ -11,6 +11,6 @@ bash scripts/setup.sh --test
 rm -f .coverage .coverage.*
 minimums=()
 if [ $# -eq 0 ]; then
-  minimums=(--cov-min control_core=90 --cov-min hardware=85 --cov-min server=80)
+  minimums=(--cov-min control_core=90 --cov-min hardware=90 --cov-min server=88)
 fi
 exec .venv/bin/python -m pytest -q --cov --cov-report= "${minimums[@]}" "$@"

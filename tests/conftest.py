@@ -19,3 +19,11 @@ def run_preset(name: str) -> SimResult:
 @pytest.fixture(scope="session")
 def preset_result():
     return run_preset
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    """Say which random order ran (pytest-randomly's header line is hidden by ``-q``)."""
+    seed = getattr(config.option, "randomly_seed", None)
+    if seed is not None and config.pluginmanager.has_plugin("randomly"):
+        terminalreporter.write_line(f"random order: repeat it with -p randomly --randomly-seed={seed}")
+

@@ -114,7 +114,7 @@ def axes_boxes(img: np.ndarray, *, min_span: float = 0.5, dark: float = 0.3) -> 
     lines = _runs(np.nonzero(d.mean(axis=1) >= min_span)[0])
     boxes: list[Box] = []
     used: set[int] = set()
-    for i, (t0, t1) in enumerate(lines):
+    for i, (_t0, t1) in enumerate(lines):
         if i in used:
             continue
         # the spine is the longest dark run of the line (tick labels may share its row)

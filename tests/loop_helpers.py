@@ -38,7 +38,7 @@ def popen_logged(cmd: list[str], label: str, **kwargs: Any) -> subprocess.Popen:
     while True:
         path = folder / f"{safe}-{n}.log"
         try:
-            f = open(path, "xb")  # noqa: SIM115 - closed below, once the child has its copy
+            f = open(path, "xb")  # closed below, once the child has its copy
             break
         except FileExistsError:
             n += 1

@@ -16,10 +16,10 @@ import pytest
 
 from server.api.app import Hub, create_app
 from server.protocol.layout import RECORD_FIELDS
+from server.testing.waiting import wait_until
 
 from .loop_helpers import control_process
 from .state_helpers import ApiRig, api_rig, ok, reset_api_rig, ring_records
-from server.testing.waiting import wait_until
 
 HDR = struct.Struct("<4sIIIQQ")
 TICK_RATE_HZ = 2000.0
@@ -83,7 +83,8 @@ def records_from(rig: ApiRig, seq0: int, n: int) -> np.ndarray:
 
 
 def test_status_and_state(api):
-    """test that status reports a live idle loop at 2 kHz with plausible timing and state returns every record field, fresh and consistent"""
+    """test that status reports a live idle loop at 2 kHz with plausible timing and state returns
+    every record field, fresh and consistent"""
     tc = api.tc
     st = ok(tc.get("/api/status"))
     assert st["alive"] is True and st["tick_rate_hz"] == TICK_RATE_HZ and st["backend"] == "sim"
@@ -112,7 +113,8 @@ def test_status_and_state(api):
 
 
 def test_patch_params_applies_in_the_loop_and_validates(api):
-    """test that a valid patch reaches the loop and reads back, and an out-of-range or ill-typed one is refused field by field, changing nothing"""
+    """test that a valid patch reaches the loop and reads back, and an out-of-range or ill-typed one
+    is refused field by field, changing nothing"""
     tc, hub = api.tc, api.hub
     r = ok(tc.patch("/api/params", json={"set": {"position.rho_Nm": 0.031, "position.switching": "quasi"}}))
     assert r["values"]["position.rho_Nm"] == 0.031 and r["values"]["position.switching"] == "quasi"
@@ -169,7 +171,8 @@ def test_nan_and_inf_are_refused(api):
 
 
 def test_reference_preview_then_apply(api):
-    """test that preview returns peaks and torque without applying, and applying makes the loop track the new reference"""
+    """test that preview returns peaks and torque without applying, and applying makes the loop
+    track the new reference"""
     tc, hub = api.tc, api.hub
     ref = {"type": "waypoints", "points": [[0, 0], [0.5, 0.3], [1.5, -0.2], [2.0, 0.0]]}
     before = hub.seg.read_status()["reference"]["position"]
@@ -192,13 +195,14 @@ def test_reference_preview_then_apply(api):
     too_many = {"type": "waypoints", "points": [[i * 0.01, 0] for i in range(10000)]}
     r = tc.post("/api/reference/preview", json={"kind": "position", "reference": too_many})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "points"
-    big = ok(tc.post("/api/reference/preview", json={"kind": "position",
-                                                     "reference": {"type": "sine", "amplitude": 1.0, "frequency_hz": 12}}))
+    big = ok(tc.post("/api/reference/preview",
+                     json={"kind": "position", "reference": {"type": "sine", "amplitude": 1.0, "frequency_hz": 12}}))
     assert any("limit" in w for w in big["warnings"])
 
 
 def test_estop_latches_and_clear_releases(api):
-    """test that the emergency stop latches a fault with zero torque from its tick on and refuses commands until cleared"""
+    """test that the emergency stop latches a fault with zero torque from its tick on and refuses
+    commands until cleared"""
     tc, hub = api.tc, api.hub
     ok(tc.post("/api/presets/fig4b"))
     wait_running(api, "fig4b", for_s=0.2, mode="position")
@@ -310,7 +314,8 @@ class RawWebSocket:
         self.sock.connect(("127.0.0.1", port))
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                           "Sec-WebSocket-Version: 13\r\n\r\n").encode())
         self.buf = b""
         while b"\r\n\r\n" not in self.buf:
             self.buf += self.sock.recv(4096)
@@ -350,7 +355,8 @@ class RawWebSocket:
 
 @pytest.mark.slow
 def test_slow_stream_client_loses_frames_not_memory(tmp_path):
-    """test that a client that stops reading makes the server skip ahead (lost records reported), with bounded backlog"""
+    """test that a client that stops reading makes the server skip ahead (lost records reported),
+    with bounded backlog"""
     import socket
     import threading
 
@@ -396,7 +402,8 @@ def test_slow_stream_client_loses_frames_not_memory(tmp_path):
 
 
 def test_recording_start_stop_list_download_delete(api, tmp_path):
-    """test that a recording is made through the API, listed with its samples, downloaded intact with its events and deleted"""
+    """test that a recording is made through the API, listed with its samples, downloaded intact
+    with its events and deleted"""
     tc = api.tc
     r = ok(tc.post("/api/recordings/start", json={"name": "api test #1", "notes": "from the test"}))
     name = r["name"]
@@ -449,7 +456,8 @@ CRAFTED = [  # (name in the URL, GET status, DELETE status)
 
 @pytest.mark.parametrize("bad,get_status,delete_status", CRAFTED)
 def test_crafted_recording_names_never_reach_outside_recordings(api, bad, get_status, delete_status):
-    """test that downloads and deletes of crafted names get their specific refusal and files outside recordings/ (also behind a symlink) survive unread"""
+    """test that downloads and deletes of crafted names get their specific refusal and files outside
+    recordings/ (also behind a symlink) survive unread"""
     tc = api.tc
     rec = api.recordings_dir
     secret = b"SENTINEL-" + bad.encode()
@@ -475,7 +483,8 @@ def test_crafted_recording_names_never_reach_outside_recordings(api, bad, get_st
 
 
 def test_a_recording_inside_recordings_is_served(api):
-    """test that the crafted-name test is not vacuous: a file with a valid name inside recordings/ is served and deleted"""
+    """test that the crafted-name test is not vacuous: a file with a valid name inside recordings/
+    is served and deleted"""
     tc = api.tc
     p = api.recordings_dir / "inside.mcap"
     p.write_bytes(b"not really mcap")
@@ -486,7 +495,8 @@ def test_a_recording_inside_recordings_is_served(api):
 
 @pytest.mark.slow
 def test_experiment_runs_a_preset_and_returns_its_metrics(api):
-    """test that POST /api/experiments runs a shortened preset on the live loop, records it and returns sim-named metrics"""
+    """test that POST /api/experiments runs a shortened preset on the live loop, records it and
+    returns sim-named metrics"""
     tc = api.tc
     run = ok(tc.post("/api/experiments", json={"preset": "fig6a", "duration_s": 3, "name": "exp-test"}))
     assert run["state"] == "done", run["error"]
@@ -509,7 +519,8 @@ def test_experiment_runs_a_preset_and_returns_its_metrics(api):
 
 
 def test_malformed_stream_messages_get_errors_and_the_stream_survives(api):
-    """test that non-JSON, binary, ill-typed or out-of-range subscriptions get an error and the connection keeps streaming"""
+    """test that non-JSON, binary, ill-typed or out-of-range subscriptions get an error and the
+    connection keeps streaming"""
     tc = api.tc
     bad = ["not json", "[1, 2]", '{"signals": "q_rad"}', '{"signals": []}', '{"signals": ["q_rad"], "rate_hz": 1e9}',
            '{"signals": ["q_rad"], "rate_hz": NaN}', '{"signals": ["q_rad"], "buckets_per_s": -1}',
@@ -533,7 +544,8 @@ def test_malformed_stream_messages_get_errors_and_the_stream_survives(api):
 
 
 def test_stream_history_and_derived_error_signals(api):
-    """test that history_s fills the first frame with the past of a tracking loop and the derived error is q_des − q per record"""
+    """test that history_s fills the first frame with the past of a tracking loop and the derived
+    error is q_des − q per record"""
     tc, hub = api.tc, api.hub
     ok(tc.post("/api/presets/fig4b"))
     wait_running(api, "fig4b", for_s=1.3, mode="position")

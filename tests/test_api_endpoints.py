@@ -11,8 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from .state_helpers import ApiRig, api_rig, ok, reset_api_rig, ring_records
 from server.testing.waiting import wait_until
+
+from .state_helpers import ApiRig, api_rig, ok, reset_api_rig, ring_records
 
 CLIENT_A = {"X-SEALab-Client": "panel-a"}
 CLIENT_B = {"X-SEALab-Client": "panel-b"}
@@ -64,7 +65,8 @@ def invalid_422(resp: Any, loc: list[Any] | None = None) -> list[dict[str, Any]]
 # -- state ---------------------------------------------------------------------------------
 
 def test_signals_and_params_describe_themselves(api):
-    """test that /api/signals lists every record field with a unit and a doc, and /api/params gives a value and a limit or choices for each tunable"""
+    """test that /api/signals lists every record field with a unit and a doc, and /api/params gives
+    a value and a limit or choices for each tunable"""
     tc = api.tc
     from server.protocol.layout import RECORD_FIELDS
 
@@ -82,7 +84,8 @@ def test_signals_and_params_describe_themselves(api):
 # -- enable / disable ----------------------------------------------------------------------
 
 def test_disable_zeroes_the_torque_without_a_fault_and_enable_rearms(api):
-    """test that POST /api/disable stops a running controller with zero torque and no fault, keeps the torque at zero even if a controller runs, and POST /api/enable re-arms it"""
+    """test that POST /api/disable stops a running controller with zero torque and no fault, keeps
+    the torque at zero even if a controller runs, and POST /api/enable re-arms it"""
     tc, hub = api.tc, api.hub
     ok(tc.post("/api/presets/fig4b"))
     wait_until(lambda: np.any(np.abs(hub.client.window(100)["tau_m_applied_Nm"]) > 0.05), timeout_s=20,
@@ -110,7 +113,8 @@ def test_disable_zeroes_the_torque_without_a_fault_and_enable_rearms(api):
 
 
 def test_enable_is_refused_while_faulted_and_disable_is_not(api):
-    """test that POST /api/enable answers 409 while a fault is latched and POST /api/disable is accepted, both keeping the fault"""
+    """test that POST /api/enable answers 409 while a fault is latched and POST /api/disable is
+    accepted, both keeping the fault"""
     tc = api.tc
     estop(api)
     refused_409(tc.post("/api/enable"), "fault latched", "ESTOP")
@@ -124,7 +128,8 @@ def test_enable_is_refused_while_faulted_and_disable_is_not(api):
 # -- mode ----------------------------------------------------------------------------------
 
 def test_mode_answers(api):
-    """test that PUT /api/mode switches the mode, refuses bad bodies (422), a latched fault (409) and a link outside the position limits (409) without latching"""
+    """test that PUT /api/mode switches the mode, refuses bad bodies (422), a latched fault (409)
+    and a link outside the position limits (409) without latching"""
     tc, hub = api.tc, api.hub
     ok(tc.post("/api/sim/reset", json={"q0_rad": 0.0}))
     assert ok(tc.put("/api/mode", json={"mode": "force"}))["mode"] == "force"
@@ -159,7 +164,8 @@ def test_params_refused_while_faulted(api):
 
 
 def test_reference_answers(api):
-    """test that PUT /api/reference applies each reference type (read back), refuses bad ones field by field (422) and while faulted (409)"""
+    """test that PUT /api/reference applies each reference type (read back), refuses bad ones field
+    by field (422) and while faulted (409)"""
     tc, hub = api.tc, api.hub
     for kind, ref in (("position", {"type": "sine", "amplitude": 0.05, "frequency_hz": 0.5}),
                       ("position", {"type": "step", "amplitude": 0.1, "t0_s": 0.5, "rise_s": 0.2}),
@@ -190,7 +196,8 @@ def test_reference_answers(api):
 # -- presets -------------------------------------------------------------------------------
 
 def test_preset_answers(api):
-    """test that POST /api/presets/{name} loads a preset with settings (read back), answers 404 for an unknown one, 422 for a bad setting and 409 while faulted"""
+    """test that POST /api/presets/{name} loads a preset with settings (read back), answers 404 for
+    an unknown one, 422 for a bad setting and 409 while faulted"""
     tc, hub = api.tc, api.hub
     st = ok(tc.post("/api/presets/fig4b", json={"settings": {"rho": 0.04}}))
     assert st["preset"]["name"] == "fig4b" and st["mode"] == "position"
@@ -209,7 +216,8 @@ def test_preset_answers(api):
 # -- simulator -----------------------------------------------------------------------------
 
 def test_sim_answers(api):
-    """test that every simulator endpoint refuses invalid bodies (422) changing nothing, and that simulator controls work while faulted (to bring the link back)"""
+    """test that every simulator endpoint refuses invalid bodies (422) changing nothing, and that
+    simulator controls work while faulted (to bring the link back)"""
     tc = api.tc
     before = ok(tc.get("/api/sim"))
     for method, path, body, loc in (
@@ -243,7 +251,8 @@ def test_sim_answers(api):
 # -- control lease -------------------------------------------------------------------------
 
 def test_control_lease_answers(api):
-    """test that GET /api/control describes the lease, take needs a valid client id (422) and release by a non-holder changes nothing"""
+    """test that GET /api/control describes the lease, take needs a valid client id (422) and
+    release by a non-holder changes nothing"""
     tc = api.tc
     assert ok(tc.get("/api/control")) == {"holder": None, "since": None, "you": None, "you_hold": False}
     invalid_422(tc.post("/api/control/take"), ["header", "x-sealab-client"])
@@ -259,7 +268,9 @@ def test_control_lease_answers(api):
 # -- recordings ----------------------------------------------------------------------------
 
 def test_recording_answers(api):
-    """test that the recordings endpoints answer 409 without a running recording, 422 for bad names and an empty annotation, 404 for a missing file, and 409 (file kept) for deleting the running one"""
+    """test that the recordings endpoints answer 409 without a running recording, 422 for bad names
+    and an empty annotation, 404 for a missing file, and 409 (file kept) for deleting the running
+    one"""
     tc = api.tc
     refused_409(tc.post("/api/recordings/stop"), "not recording")
     refused_409(tc.post("/api/recordings/annotate", json={"text": "hello"}), "not recording")
@@ -316,7 +327,8 @@ def test_experiment_invalid_bodies(api, body, loc, words):
 
 @pytest.mark.slow
 def test_experiment_refused_while_faulted_or_busy_and_polled(api):
-    """test that POST /api/experiments answers 409 while a fault is latched or another run is going, and a run started with wait=false can be polled to done"""
+    """test that POST /api/experiments answers 409 while a fault is latched or another run is going,
+    and a run started with wait=false can be polled to done"""
     tc = api.tc
     r = tc.get("/api/experiments/0000-nope")
     assert r.status_code == 404 and "0000-nope" in r.json()["detail"]
@@ -349,7 +361,8 @@ def test_experiment_refused_while_faulted_or_busy_and_polled(api):
     ("/api/sim/disturbances", {"type": "step", "torque_Nm": 0.1, "t0_s": "now", "t1_s": 1}),
 ])
 def test_ill_typed_simulator_fields_are_refused(api, path, body):
-    """test that an environment or disturbance with an ill-typed or out-of-range field is refused with 422 and breaks nothing in the loop"""
+    """test that an environment or disturbance with an ill-typed or out-of-range field is refused
+    with 422 and breaks nothing in the loop"""
     tc = api.tc
     before = ok(tc.get("/api/sim"))
     r = tc.request("PUT" if path.endswith("environment") else "POST", path, json=body)

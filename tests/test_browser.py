@@ -231,8 +231,8 @@ def test_viser_view_connects(server, panel, clean):
         frame = wait_until(lambda: next((f for f in page.frames if "/viser/" in f.url), None), timeout_s=WAIT_S,
                            what="viser frame", describe=lambda: [f.url for f in page.frames])
         wait_until(lambda: frame.title() == "Viser", timeout_s=WAIT_S, what="viser client page")
-        frame.wait_for_function("document.querySelector('#root') && document.querySelector('#root').children.length > 0",
-                                timeout=VISER_MS)
+        frame.wait_for_function("document.querySelector('#root')"
+                                " && document.querySelector('#root').children.length > 0", timeout=VISER_MS)
         wait_until(lambda: [u for u in sockets if "/viser" in u], timeout_s=VISER_MS / 1000,
                    what="the viser client's websocket", describe=lambda: sockets)
     finally:

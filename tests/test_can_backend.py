@@ -210,7 +210,8 @@ def test_device_watchdog_zeroes_torque_when_commands_stop() -> None:
 
 
 def test_device_stays_safe_while_disabled_without_commands() -> None:
-    """test that a safe-stopped (disabled) device does not trip its watchdog when commands stop, while an enabled one does."""
+    """test that a safe-stopped (disabled) device does not trip its watchdog when commands stop,
+    while an enabled one does."""
     with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, emulate_timing=False, watchdog_timeout_s=0.1) as b:
         b.read()
         b.write(0.5)
@@ -309,8 +310,8 @@ def test_a_late_device_thread_answers_in_model_time_and_a_late_loop_still_gets_i
                 time.sleep(0.003)  # and the loop comes 2.4 ms past its deadline
             # the device catches up before the loop reads (whether it catches up within the
             # read's own grace wait depends on the machine's load: not what is tested here)
-            wait_until(lambda: len(b.device.stats.reply_delays_s) > sent, timeout_s=10, what="the late answer sent",
-                       describe=lambda: b.device.stats)
+            wait_until(lambda sent=sent: len(b.device.stats.reply_delays_s) > sent, timeout_s=10,
+                       what="the late answer sent", describe=lambda: b.device.stats)
             b.read()
         assert b.stats.missed == 0 and b.stats.feedback_ok >= 5
         assert b.device.stats.late_answers >= 5 and b.device.stats.max_lag_s > 1e-3
@@ -433,7 +434,9 @@ def test_device_exposes_the_simulator_controls(emulated: EmulatedCanBackend) -> 
 
 @pytest.mark.parametrize("hold_device", [False, True], ids=["answered-before-reset", "answered-after-reset"])
 def test_first_read_after_a_reset_is_the_reset_state_like_the_simulator(hold_device: bool) -> None:
-    """test that write, device.reset_state, read (the loop's order when a preset or sim reset applies) returns the reset state itself, as SimBackend does, whether the device answered the command before or after the reset."""
+    """test that write, device.reset_state, read (the loop's order when a preset or sim reset
+    applies) returns the reset state itself, as SimBackend does, whether the device answered the
+    command before or after the reset."""
     sim = SimBackend().open()
     with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         for _ in range(50):
@@ -471,7 +474,8 @@ def test_first_read_after_a_reset_is_the_reset_state_like_the_simulator(hold_dev
 
 
 def test_reset_before_the_first_read_replaces_the_initial_sample() -> None:
-    """test that a reset right after open() makes the first read return the reset state, not the handshake's Initial sample."""
+    """test that a reset right after open() makes the first read return the reset state, not the
+    handshake's Initial sample."""
     with EmulatedCanBackend(feedback_timeout_s=SLOW_OK, watchdog_timeout_s=CALM_WATCHDOG, emulate_timing=False) as b:
         b.device.reset_state(0.3)
         assert b.read().q_true_rad == 0.3
@@ -524,7 +528,8 @@ RELATIVE_TOL = {"rms_error": 0.025, "max_error": 0.04, "rms_error_quiet": 0.025,
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["fig4b", "fig6a"])
 def test_presets_over_emulated_can_match_the_simulator(name: str) -> None:
-    """test that a preset run by the real control loop over the emulated CAN device reaches the simulator's metrics, with no frame missing."""
+    """test that a preset run by the real control loop over the emulated CAN device reaches the
+    simulator's metrics, with no frame missing."""
     duration_s = 4.0
     ref = simulate(get_preset(name), duration_s=duration_s).metrics()
     got, counters = _preset_over_can_through_the_loop(name, duration_s)

@@ -577,7 +577,8 @@ def test_bench_recorder(tmp_path: Path) -> None:
     _num(fig, "live_samples", 1000, 20_000, proc)  # ≈ 1 s at 2 kHz
     assert fig["live_drops"] == 0, str(proc)  # the ring holds 32 s: nothing can be lost in 1 s
     total = _num(fig, "bytes_per_sample", 20, 1000, proc)
-    assert 20 < _num(fig, "records_channel_bytes_per_sample", 1, 1000, proc) < total, str(proc)  # the plot/tf channels cost
+    # below the total: the plot/tf channels cost
+    assert 20 < _num(fig, "records_channel_bytes_per_sample", 1, 1000, proc) < total, str(proc)
     _num(fig, "live_max_lag_records", 0, 20_000, proc)
     _num(fig, "drain_samples_per_s", 1000, 1e8, proc)
     _num(fig, "backlog_bytes_per_sample", 20, 1000, proc)
@@ -587,12 +588,14 @@ def test_bench_recorder(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("realtime", [pytest.param(False, id="plain"), pytest.param(True, id="rt", marks=pytest.mark.rt)])
+@pytest.mark.parametrize("realtime", [pytest.param(False, id="plain"),
+                                      pytest.param(True, id="rt", marks=pytest.mark.rt)])
 def test_bench_can(tmp_path: Path, realtime: bool) -> None:
     """test that `sealab bench can --seconds 1 [--rt]` runs 2000 ticks on the emulated bus, the
     device in its own process and the simulator, with bus loads, costs and targets consistent"""
     fig, proc = _bench(tmp_path, "can", "--seconds", "1", *(["--rt"] if realtime else []))
-    assert (fig["seconds"], fig["tick_rate_hz"], fig["bitrate_bit_s"], fig["sim_seconds"]) == (1.0, 2000.0, 1_000_000, 1.0)
+    assert ((fig["seconds"], fig["tick_rate_hz"], fig["bitrate_bit_s"], fig["sim_seconds"])
+            == (1.0, 2000.0, 1_000_000, 1.0))
     assert fig["can_ticks"] == fig["tcp_ticks"] == 2000, str(proc)
     for p in ("can", "tcp"):
         _num(fig, f"{p}_missed_feedback", 0, 2000, proc)

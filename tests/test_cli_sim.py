@@ -87,7 +87,7 @@ def test_list_prints_one_line_per_preset(tmp_path: Path) -> None:
     assert out.returncode == 0, str(out)
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
     assert [ln.split()[0] for ln in lines] == list(PRESETS), str(out)
-    for ln, (name, scn) in zip(lines, PRESETS.items()):
+    for ln, scn in zip(lines, PRESETS.values()):
         assert ln.split(None, 2)[1:] == [scn.mode, scn.description], ln
 
 
@@ -167,11 +167,14 @@ def test_sim_plot_shades_the_disturbance_window(tmp_path: Path) -> None:
     # the panels share the time axis; the motor torque (no legend over it) spans t = 0 … 6 s
     trace = trace_mask(boxes[2].inner(img), "C2").any(axis=0).nonzero()[0]
     t0_px, t1_px = trace.min(), trace.max()
+
+    def frac(px: float) -> float:
+        return (px - t0_px) / (t1_px - t0_px) * 6.0
+
     for k, box in enumerate(boxes):
         region = box.inner(img)
         cols = shaded_columns(region).nonzero()[0]
         assert cols.size, f"panel {k}: no shaded window"
-        frac = lambda px: (px - t0_px) / (t1_px - t0_px) * 6.0
         assert frac(cols.min()) == pytest.approx(4.0, abs=0.1), (k, frac(cols.min()))
         assert frac(cols.max()) == pytest.approx(5.5, abs=0.1), (k, frac(cols.max()))
         assert shaded_fraction(region) == pytest.approx((cols.max() - cols.min() + 1) / region.shape[1], abs=0.01)

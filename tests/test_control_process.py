@@ -90,7 +90,8 @@ def test_killed_reader_does_not_disturb_the_loop():
 
 
 def test_killed_control_process_is_seen_dead_at_once_and_restart_is_clean():
-    """test that a reader sees a SIGKILLed control process as dead by its pid (not by waiting for its heartbeat to age), commands time out, and a new process starts over the stale segment"""
+    """test that a reader sees a SIGKILLed control process as dead by its pid (not by waiting for
+    its heartbeat to age), commands time out, and a new process starts over the stale segment"""
     with control_process() as (proc, client):
         name = client.seg.name
         assert client.alive()
@@ -127,7 +128,8 @@ def test_killed_control_process_is_seen_dead_at_once_and_restart_is_clean():
 
 
 def test_a_stopped_control_process_is_seen_dead_by_its_heartbeat_and_alive_when_continued():
-    """test that a control process that stops running (SIGSTOP, pid still alive) is seen dead once its heartbeat is older than the allowance, and alive again when continued"""
+    """test that a control process that stops running (SIGSTOP, pid still alive) is seen dead once
+    its heartbeat is older than the allowance, and alive again when continued"""
     with control_process() as (proc, client):
         assert client.alive()
         os.kill(proc.pid, signal.SIGSTOP)

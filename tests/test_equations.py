@@ -33,7 +33,8 @@ def _ref(t, phase):
 
 @pytest.mark.parametrize("seed", range(5))
 def test_corrected_beta_satisfies_sigma_dot(seed):
-    """test that the corrected β_P gives σ̇ = −α_P τ + β_P on the nominal model to machine precision, and the printed one does not"""
+    """test that the corrected β_P gives σ̇ = −α_P τ + β_P on the nominal model to machine
+    precision, and the printed one does not"""
     rng = np.random.default_rng(seed)
     n = NominalModel(b_m=1e-3 * rng.random(), b_l=1e-3 * rng.random())
     kl, bl, km, bm = n.k / n.J_l, n.b_l / n.J_l, n.k / n.J_m, n.b_m / n.J_m

@@ -27,7 +27,8 @@ def _control_pid(shm: str) -> int:
 
 @pytest.mark.slow
 def test_killed_server_leaves_the_loop_running_and_a_restart_reattaches(tmp_path):
-    """test that kill -9 of the server keeps the loop running, a new server reattaches and shows its state, and the interrupted recording is readable"""
+    """test that kill -9 of the server keeps the loop running, a new server reattaches and shows its
+    state, and the interrupted recording is readable"""
     with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
         assert api.post("/api/presets/fig4b").status_code == 200
         r = api.post("/api/recordings/start", json={"name": "interrupted"})
@@ -114,7 +115,8 @@ def test_killed_control_process_is_shown_and_commands_refused(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the_segment(tmp_path):
-    """test that `sealab serve` stopped by SIGTERM exits 0 after stopping the control process and the recorder it started and removing the segment"""
+    """test that `sealab serve` stopped by SIGTERM exits 0 after stopping the control process and
+    the recorder it started and removing the segment"""
     shm = test_segment_name("sigterm")
     port = free_port()
     proc = start_serve(shm, port, "--no-viser", recordings=str(tmp_path))
@@ -150,7 +152,8 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
 
 
 def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_torque():
-    """test that with the emulated SEA in a process of its own (loopback CAN), kill -9 of the control process makes the device's watchdog zero the torque within its timeout"""
+    """test that with the emulated SEA in a process of its own (loopback CAN), kill -9 of the
+    control process makes the device's watchdog zero the torque within its timeout"""
     import subprocess
     import sys
 

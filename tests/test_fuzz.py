@@ -13,11 +13,11 @@ from typing import Any
 import pytest
 
 schemathesis = pytest.importorskip("schemathesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis.errors import Unsatisfiable  # noqa: E402
-from schemathesis import GenerationMode  # noqa: E402
-from schemathesis.checks import not_a_server_error  # noqa: E402
-from schemathesis.specs.openapi.checks import (  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402 - after the importorskip
+from hypothesis.errors import Unsatisfiable  # noqa: E402 - after the importorskip
+from schemathesis import GenerationMode  # noqa: E402 - after the importorskip
+from schemathesis.checks import not_a_server_error  # noqa: E402 - after the importorskip
+from schemathesis.specs.openapi.checks import (  # noqa: E402 - after the importorskip
     content_type_conformance,
     negative_data_rejection,
     response_headers_conformance,
@@ -25,10 +25,10 @@ from schemathesis.specs.openapi.checks import (  # noqa: E402
     status_code_conformance,
 )
 
-from server.api.app import Hub, create_app  # noqa: E402
+from server.api.app import Hub, create_app  # noqa: E402 - after the importorskip
+from server.testing.waiting import wait_until  # noqa: E402 - after the importorskip
 
-from .loop_helpers import control_process  # noqa: E402
-from server.testing.waiting import wait_until  # noqa: E402
+from .loop_helpers import control_process  # noqa: E402 - after the importorskip
 
 #: every answer to a valid request: documented status, content type, headers and body
 POSITIVE_CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
@@ -123,7 +123,8 @@ def fuzz(app, hub: Hub, strategy: Any, checks: list, max_examples: int, statuses
 
 @pytest.mark.slow
 def test_every_operation_answers_by_its_schema_and_rejections_change_nothing(fuzz_target):
-    """test that fuzzed valid and invalid requests to every operation never get a 5xx, every answer (2xx bodies included) conforms to the schema, and a rejected one changes nothing"""
+    """test that fuzzed valid and invalid requests to every operation never get a 5xx, every answer
+    (2xx bodies included) conforms to the schema, and a rejected one changes nothing"""
     app, hub = fuzz_target
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     failures: dict[str, str] = {}
@@ -214,7 +215,8 @@ SESSION: list[tuple[str, str, dict | None, Any, dict | None]] = [
 
 @pytest.mark.slow
 def test_every_operation_answers_a_valid_session_by_its_schema(fuzz_target):
-    """test that a scripted session of valid requests gets a 2xx from every operation, each answer conforming to the operation's documented schema"""
+    """test that a scripted session of valid requests gets a 2xx from every operation, each answer
+    conforming to the operation's documented schema"""
     app, hub = fuzz_target
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     settle(app, hub)

@@ -175,7 +175,8 @@ def assert_sim_safe(b: FailingSim, k: int) -> None:
 
 
 def test_one_missed_read_holds_the_last_torque_for_that_tick() -> None:
-    """test that a read timing out once holds the previous tick's torque (written to the driver), counts the miss, and latches nothing"""
+    """test that a read timing out once holds the previous tick's torque (written to the driver),
+    counts the miss, and latches nothing"""
     b = FailingSim(read_error=lambda: TimeoutError("no feedback frame"))
     with loop_over(b) as lp:
         start_tracking(lp)
@@ -195,7 +196,8 @@ def test_one_missed_read_holds_the_last_torque_for_that_tick() -> None:
 
 
 def test_feedback_missing_too_long_latches_backend_timeout() -> None:
-    """test that read timeouts in a row hold the torque up to max_missed_feedback ticks, then latch BACKEND_TIMEOUT with zero torque"""
+    """test that read timeouts in a row hold the torque up to max_missed_feedback ticks, then latch
+    BACKEND_TIMEOUT with zero torque"""
     b = FailingSim(read_error=lambda: TimeoutError("no feedback frame"))
     with loop_over(b) as lp:
         n = lp.max_missed_feedback
@@ -222,7 +224,8 @@ def test_feedback_missing_too_long_latches_backend_timeout() -> None:
 
 @pytest.mark.slow
 def test_a_burst_of_lost_can_answers_latches_backend_io_and_disables_the_device() -> None:
-    """test that over the emulated CAN device the loop holds the torque through lost answers, and max_missed in a row latch BACKEND_IO with the device disabled at zero torque"""
+    """test that over the emulated CAN device the loop holds the torque through lost answers, and
+    max_missed in a row latch BACKEND_IO with the device disabled at zero torque"""
     from hardware.can_backend import EmulatedCanBackend
     from hardware.can_protocol import DeviceState
 
@@ -264,7 +267,8 @@ def test_a_burst_of_lost_can_answers_latches_backend_io_and_disables_the_device(
                                    lambda: RuntimeError("bus off: bug in the driver")],
                          ids=["OSError", "BackendIOError", "bug"])
 def test_read_error_latches_backend_io_and_safe_stops(error: Callable[[], BaseException]) -> None:
-    """test that a read raising (I/O error or a bug in the backend) latches BACKEND_IO at that tick, faults the backend at zero torque, and the loop goes on"""
+    """test that a read raising (I/O error or a bug in the backend) latches BACKEND_IO at that tick,
+    faults the backend at zero torque, and the loop goes on"""
     b = FailingSim(read_error=error)
     with loop_over(b) as lp:
         start_tracking(lp)
@@ -300,7 +304,8 @@ def test_a_read_failing_for_ever_stays_latched_and_safe() -> None:
 @pytest.mark.parametrize("error", [lambda: OSError("bus off"), lambda: RuntimeError("bug in the driver")],
                          ids=["OSError", "bug"])
 def test_write_error_latches_backend_io_with_zero_torque(error: Callable[[], BaseException]) -> None:
-    """test that a write raising latches BACKEND_IO at that tick, records zero applied torque and leaves the driver at zero"""
+    """test that a write raising latches BACKEND_IO at that tick, records zero applied torque and
+    leaves the driver at zero"""
     b = FailingSim(write_error=error)
     with loop_over(b) as lp:
         start_tracking(lp)
@@ -315,7 +320,8 @@ def test_write_error_latches_backend_io_with_zero_torque(error: Callable[[], Bas
 
 
 def test_write_error_while_holding_the_torque_latches_backend_io() -> None:
-    """test that when the hold write of a tick without feedback fails, BACKEND_IO latches at that tick with zero torque"""
+    """test that when the hold write of a tick without feedback fails, BACKEND_IO latches at that
+    tick with zero torque"""
     b = FailingSim(read_error=lambda: TimeoutError("no feedback frame"))
     with loop_over(b) as lp:
         start_tracking(lp)
@@ -356,7 +362,8 @@ def test_non_finite_encoder_reading_latches_sensor_nonfinite(which: str) -> None
 @pytest.mark.parametrize("failure, bit", [("raise", Fault.CONTROLLER_ERROR), ("nan", Fault.TORQUE_NONFINITE)],
                          ids=["raise", "nan"])
 def test_controller_failure_latches_at_that_tick(failure: str, bit: Fault) -> None:
-    """test that a controller raising latches CONTROLLER_ERROR, and a non-finite torque command TORQUE_NONFINITE, with zero torque from that tick"""
+    """test that a controller raising latches CONTROLLER_ERROR, and a non-finite torque command
+    TORQUE_NONFINITE, with zero torque from that tick"""
     b = FailingSim()
     with loop_over(b) as lp:
         stack = FaultyStack(ControllerConfig())
@@ -387,7 +394,8 @@ def test_controller_failure_latches_at_that_tick(failure: str, bit: Fault) -> No
                                                        "t1_s": 30.0}}],
 ], ids=["reference-beyond-the-limit", "disturbance-beyond-the-motor"])
 def test_position_run_pushed_past_the_limit_latches_position_limit(push: list[dict[str, Any]]) -> None:
-    """test that a position run driven past q_max (a reference beyond it, or a disturbance stronger than the motor) latches POSITION_LIMIT at the first tick outside, with zero torque"""
+    """test that a position run driven past q_max (a reference beyond it, or a disturbance stronger
+    than the motor) latches POSITION_LIMIT at the first tick outside, with zero torque"""
     b = FailingSim()
     with loop_over(b) as lp:
         start_tracking(lp)
@@ -416,7 +424,8 @@ def test_position_run_pushed_past_the_limit_latches_position_limit(push: list[di
 
 
 def test_real_time_run_latches_a_failing_read_and_keeps_running() -> None:
-    """test that ControlLoop.run (real-time pacing, command worker) latches BACKEND_IO at the failing tick and keeps ticking at zero torque"""
+    """test that ControlLoop.run (real-time pacing, command worker) latches BACKEND_IO at the
+    failing tick and keeps ticking at zero torque"""
     k = 600  # 0.3 s in
     b = FailingSim(read_fails=from_tick(k, 1))
     with loop_over(b) as lp:
@@ -437,7 +446,8 @@ def test_real_time_run_latches_a_failing_read_and_keeps_running() -> None:
 
 @pytest.mark.slow
 def test_fig4a_rho_schedule_runs_inside_the_loop() -> None:
-    """test that fig4a run by the loop raises rho_scale ×20 over 9–14 s (loop, status and records), reproducing `sealab sim fig4a`"""
+    """test that fig4a run by the loop raises rho_scale ×20 over 9–14 s (loop, status and records),
+    reproducing `sealab sim fig4a`"""
     scn = PRESETS["fig4a"]
     assert scn.rho_schedule == ((9.0, 1.0), (14.0, 20.0)) and scn.duration_s == 20.0
     n = int(round(scn.duration_s * 2000))

@@ -30,7 +30,8 @@ def test_error_poles_at_exp_minus_gT(order, g):
 
 
 def test_eig_of_defective_triple_pole_scatters():
-    """test that numerical eig scatters the defective triple pole (why the tests use the characteristic polynomial, ERRATA E4)"""
+    """test that numerical eig scatters the defective triple pole (why the tests use the
+    characteristic polynomial, ERRATA E4)"""
     obs = PolyDisturbanceObserver(3, 500.0, T)
     ev = np.linalg.eigvals(obs.error_matrix())
     assert np.max(np.abs(ev - math.exp(-500 * T))) > 1e-6
@@ -53,7 +54,8 @@ def _run_channel(order, g, d_of_t, n=600):
 
 @pytest.mark.parametrize("kind", ["constant", "ramp", "parabola"])
 def test_second_order_dob_zero_steady_state_error(kind):
-    """test that the second-order DOb estimates constant, ramp and parabolic disturbances and their derivatives with zero steady-state error"""
+    """test that the second-order DOb estimates constant, ramp and parabolic disturbances and their
+    derivatives with zero steady-state error"""
     coef = {"constant": (3.0, 0.0, 0.0), "ramp": (3.0, 200.0, 0.0), "parabola": (3.0, 200.0, 4000.0)}[kind]
 
     def d(t):
@@ -84,7 +86,8 @@ class _Ramp(Disturbance):
 
 
 def test_ramp_torque_estimated_with_slope_ratio_one_in_closed_loop():
-    """test that a ramp torque on the link of the simulated SEA, quantised encoders and filters included, is estimated with a slope ratio of 1.00 ± 0.01"""
+    """test that a ramp torque on the link of the simulated SEA, quantised encoders and filters
+    included, is estimated with a slope ratio of 1.00 ± 0.01"""
     cfg = PRESETS["fig4b"].controller
     n = cfg.nominal
     # the true plant equals the nominal model, so the lumped disturbance is exactly τ_dis/J_l

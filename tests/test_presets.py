@@ -22,20 +22,25 @@ def _rms(x):
 
 @pytest.mark.slow
 def test_fig4a_conventional_fails_at_low_rho_and_chatters_at_high_rho(preset_result):
-    """test that conventional SMC does not track at low ρ, tracks after ρ is raised, and then chatters more than the proposed controller"""
+    """test that conventional SMC does not track at low ρ, tracks after ρ is raised, and then
+    chatters more than the proposed controller"""
     a, b = preset_result("fig4a"), preset_result("fig4b")
     low = _segment(a, 1, 9)
     high = _segment(a, 15, 20)
     assert _rms(a.error()[low]) > 20 * _rms(b.error()[low])  # no tracking at low ρ
     assert _rms(a.error()[high]) < 0.01  # tracks at high ρ ...
     tau_a, tau_b = a.signals["tau_m_Nm"], b.signals["tau_m_Nm"]
-    tv = lambda x: np.sum(np.abs(np.diff(x))) / 5.0  # noqa: E731
+
+    def tv(x):
+        return np.sum(np.abs(np.diff(x))) / 5.0
+
     assert tv(tau_a[high]) > 1.6 * tv(tau_b[high])  # ... with more chattering
     assert hf_rms(tau_a[high], 2000) > 1.25 * hf_rms(tau_b[high], 2000)
 
 
 def test_fig4b_proposed_tracks_accurately_with_low_chattering(preset_result):
-    """test that the proposed DOb + SMC tracks the sine within a few mrad, also under the random torque, without saturating"""
+    """test that the proposed DOb + SMC tracks the sine within a few mrad, also under the random
+    torque, without saturating"""
     m = preset_result("fig4b").metrics()
     assert m["rms_error"] < 0.006  # < 4 % of the 0.1592 rad amplitude
     assert m["rms_error_quiet"] < 0.003
@@ -105,7 +110,8 @@ def test_fig6b_force_regulated_after_contact(preset_result):
 
 @pytest.mark.slow
 def test_fig6c_link_moves_freely_with_small_spring_torque(preset_result):
-    """test that under zero-force control the human moves the link by tenths of a rad while the spring torque stays small"""
+    """test that under zero-force control the human moves the link by tenths of a rad while the
+    spring torque stays small"""
     r = preset_result("fig6c")
     s = r.signals
     sel = _segment(r, 1, 20)

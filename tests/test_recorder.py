@@ -182,7 +182,7 @@ def test_message_times_are_monotonic_plus_offset(tmp_path: Path) -> None:
     offset = int(read_recording(path)[2]["sealab.recording"]["clock_offset_ns"])
     t_by_seq = dict(zip(want["seq"].tolist(), want["t_ns"].tolist()))
     with open(path, "rb") as f:
-        for _, channel, m in make_reader(f).iter_messages(topics=[STATE_TOPIC, RECORDS_TOPIC]):
+        for _, _channel, m in make_reader(f).iter_messages(topics=[STATE_TOPIC, RECORDS_TOPIC]):
             seq = json.loads(m.data)["seq"]
             assert m.publish_time == t_by_seq[seq]
             assert m.log_time == t_by_seq[seq] + offset

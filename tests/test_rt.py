@@ -264,7 +264,7 @@ def test_waiter_never_wakes_early_and_keeps_the_grid() -> None:
     period = 1_000_000
     w = PeriodicWaiter(period, spin_ns=200_000)
     t0 = w.start()
-    for i in range(50):
+    for _ in range(50):
         tick = w.wait()
         assert tick.wake_ns >= tick.deadline_ns
         assert tick.lateness_ns == tick.wake_ns - tick.deadline_ns

@@ -49,7 +49,8 @@ def first_frame(ws, names: list[str]) -> dict:
 
 
 def test_token_required_for_api_and_stream(loop_hub, tmp_path):
-    """test that with a token every /api call and the stream need it (refused calls change nothing), and with it the stream carries the loop's live state"""
+    """test that with a token every /api call and the stream need it (refused calls change nothing),
+    and with it the stream carries the loop's live state"""
     app = create_app(loop_hub, token=TOKEN, recordings_dir=tmp_path)
     with TestClient(app) as tc:
         bearer = {"Authorization": f"Bearer {TOKEN}"}
@@ -83,7 +84,8 @@ def test_token_required_for_api_and_stream(loop_hub, tmp_path):
 
 
 def test_cross_origin_mutations_refused(loop_hub, tmp_path):
-    """test that a mutating call or a stream from a foreign origin is refused (CORS closed by default), changing nothing, while same-origin calls and reads work"""
+    """test that a mutating call or a stream from a foreign origin is refused (CORS closed by
+    default), changing nothing, while same-origin calls and reads work"""
     app = create_app(loop_hub, recordings_dir=tmp_path)
     evil = {"Origin": "http://evil.example"}
     with TestClient(app) as tc:
@@ -103,7 +105,8 @@ def test_cross_origin_mutations_refused(loop_hub, tmp_path):
 
 
 def test_a_listed_cors_origin_is_allowed(loop_hub, tmp_path):
-    """test that an origin given in cors_origins may mutate and stream, gets CORS headers and a preflight answer, while others stay refused"""
+    """test that an origin given in cors_origins may mutate and stream, gets CORS headers and a
+    preflight answer, while others stay refused"""
     lab = {"Origin": "http://lab.example"}
     app = create_app(loop_hub, recordings_dir=tmp_path, cors_origins=("http://lab.example",))
     with TestClient(app) as tc:
@@ -122,7 +125,8 @@ def test_a_listed_cors_origin_is_allowed(loop_hub, tmp_path):
 
 
 def test_one_panel_holds_control_others_watch_until_take_over(loop_hub, tmp_path):
-    """test that a second panel is refused (nothing applied) until it takes over, the e-stop always works, scripts are not blocked"""
+    """test that a second panel is refused (nothing applied) until it takes over, the e-stop always
+    works, scripts are not blocked"""
     app = create_app(loop_hub, recordings_dir=tmp_path)
     a, b = {"X-SEALab-Client": "panel-a"}, {"X-SEALab-Client": "panel-b"}
     with TestClient(app) as tc:
@@ -172,7 +176,8 @@ def test_loopback_detection():
 
 
 def test_viser_proxy_needs_the_token_too(loop_hub, tmp_path):
-    """test that the 3D view's proxied websocket is refused without the token, and that ?token= on the page sets a cookie for it"""
+    """test that the 3D view's proxied websocket is refused without the token, and that ?token= on
+    the page sets a cookie for it"""
     from .serve_helpers import free_port
 
     app = create_app(loop_hub, token="tok-12345", viser_port=free_port(), recordings_dir=tmp_path)

@@ -337,7 +337,7 @@ def test_attach_missing_segment_raises(name: str) -> None:
 def test_attach_layout_mismatch_raises(name: str) -> None:
     """test that attaching to a segment written with another layout raises LayoutMismatch."""
     with StateSegment.create(name, capacity=16) as seg:
-        header = np.ndarray((), HEADER_DTYPE, buffer=seg._buf, offset=0)  # noqa: SLF001
+        header = np.ndarray((), HEADER_DTYPE, buffer=seg._buf, offset=0)
         header["layout_hash"] = 12345
         del header
         with pytest.raises(LayoutMismatch):
@@ -495,12 +495,12 @@ def test_invalid_command_payload_raises_decode_error(name: str) -> None:
     """test that a payload that is valid JSON but not an object raises CommandDecodeError once."""
     with StateSegment.create(name, capacity=16) as seg:
         # a foreign client writing the block by hand, following the seqlock protocol
-        from server.ipc.shm import _C  # noqa: PLC0415 - the test plays a foreign client
+        from server.ipc.shm import _C  # the test plays a foreign client
 
         data = b"[1, 2]"
-        seg._buf[_C["payload"] : _C["payload"] + len(data)] = data  # noqa: SLF001
-        seg._cmd_length.value = len(data)  # noqa: SLF001
-        seg._cmd_version.value = 1  # noqa: SLF001
+        seg._buf[_C["payload"] : _C["payload"] + len(data)] = data
+        seg._cmd_length.value = len(data)
+        seg._cmd_version.value = 1
         with pytest.raises(CommandDecodeError) as info:
             seg.poll_command()
         assert info.value.version == 1
@@ -512,11 +512,11 @@ def test_torn_command_is_not_read_and_dead_sender_is_repaired(name: str) -> None
     with StateSegment.create(name, capacity=16) as loop, StateSegment.attach(name) as client:
         v1 = client.send_command({"a": 1})
         assert loop.poll_command() == (v1, {"a": 1})
-        client._cmd_seq.value += 1  # noqa: SLF001 - a sender that died mid-write
-        client._cmd_version.value += 1  # noqa: SLF001
+        client._cmd_seq.value += 1  # a sender that died mid-write
+        client._cmd_version.value += 1
         assert loop.poll_command() is None  # odd counter: never a half-written payload
         v3 = client.send_command({"a": 3})
-        assert client._cmd_seq.value % 2 == 0  # noqa: SLF001
+        assert client._cmd_seq.value % 2 == 0
         assert loop.poll_command() == (v3, {"a": 3})
 
 

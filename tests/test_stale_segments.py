@@ -141,7 +141,8 @@ def base() -> Iterator[str]:
 
 
 def test_segment_of_a_sigkilled_writer_is_removed_and_named(base):
-    """test that remove_stale_segments removes the segment a SIGKILLed writer left, once its heartbeat is older than stale_after_s, and reports its name, writer pid, reason and size"""
+    """test that remove_stale_segments removes the segment a SIGKILLed writer left, once its
+    heartbeat is older than stale_after_s, and reports its name, writer pid, reason and size"""
     name = f"{base}-dead"
     pid = _killed_writer(name)
     assert remove_stale_segments(prefix=base, stale_after_s=60.0) == []  # the beat is recent
@@ -159,7 +160,8 @@ def test_segment_of_a_sigkilled_writer_is_removed_and_named(base):
 
 
 def test_segment_of_a_live_writer_is_kept_whatever_its_heartbeat(base):
-    """test that a segment whose writer lives is kept, even with a heartbeat far older than stale_after_s or the state STOPPED"""
+    """test that a segment whose writer lives is kept, even with a heartbeat far older than
+    stale_after_s or the state STOPPED"""
     with StateSegment.create(f"{base}-live", capacity=16) as seg:
         _rewrite_header(seg.name, heartbeat_ns=time.monotonic_ns() - 3_600 * 10**9)
         assert remove_stale_segments(prefix=base, stale_after_s=0.0) == []
@@ -171,7 +173,8 @@ def test_segment_of_a_live_writer_is_kept_whatever_its_heartbeat(base):
 
 
 def test_segment_whose_writer_pid_was_reused_is_removed(base):
-    """test that a segment whose writer pid now belongs to a process started after the segment was made counts as dead"""
+    """test that a segment whose writer pid now belongs to a process started after the segment was
+    made counts as dead"""
     name = f"{base}-reused"
     later = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
@@ -187,7 +190,8 @@ def test_segment_whose_writer_pid_was_reused_is_removed(base):
 
 
 def test_foreign_files_named_like_ours_are_kept(base):
-    """test that files in /dev/shm named like SEA Lab segments but without a valid SEA Lab header of this layout are left untouched, even with a dead 'writer pid' in them"""
+    """test that files in /dev/shm named like SEA Lab segments but without a valid SEA Lab header of
+    this layout are left untouched, even with a dead 'writer pid' in them"""
     dead = _dead_pid()
     old_ns = time.monotonic_ns() - 60 * 10**9
     foreign = {
@@ -302,7 +306,8 @@ def _check_start_up_clean_up(prog: str, start: Callable[[], contextlib.AbstractC
 def _assert_cleaned(names: dict[str, str], log: str, prog: str) -> None:
     assert not segment_exists(names["dead"]), log
     assert segment_exists(names["live"]) and segment_exists(names["foreign"]), log
-    said = f"{prog}: removed stale shared memory {names['dead']!r} (14.8 MB): its writer pid {names['dead_pid']} is dead"
+    said = (f"{prog}: removed stale shared memory {names['dead']!r} (14.8 MB): "
+            f"its writer pid {names['dead_pid']} is dead")
     assert said in log, (f"{names['dead']} is gone, but {prog} did not say it removed it (another `sealab serve` "
                          f"without {CLEANUP_PREFIX_ENV} started meanwhile?); its output:\n{log}")
     assert names["live"] not in log and names["foreign"] not in log, log
@@ -336,13 +341,16 @@ def _sealab_serve(recordings: Path) -> Iterator[Callable[[], str]]:
 
 @pytest.mark.slow
 def test_control_start_removes_the_segment_of_a_sigkilled_control_process():
-    """test that `sealab control` at start removes the segment a SIGKILLed control process left and says so, and keeps a live writer's segment and a foreign file"""
+    """test that `sealab control` at start removes the segment a SIGKILLed control process left and
+    says so, and keeps a live writer's segment and a foreign file"""
     _check_start_up_clean_up("sealab control", _sealab_control)
 
 
 @pytest.mark.slow
 def test_serve_start_removes_the_segment_of_a_sigkilled_control_process(tmp_path):
-    """test that `sealab serve` at start removes the segment a SIGKILLed control process left and says so (before its control process starts), and keeps a live writer's segment and a foreign file"""
+    """test that `sealab serve` at start removes the segment a SIGKILLed control process left and
+    says so (before its control process starts), and keeps a live writer's segment and a foreign
+    file"""
     logs: list[str] = []
 
     @contextlib.contextmanager
@@ -357,7 +365,8 @@ def test_serve_start_removes_the_segment_of_a_sigkilled_control_process(tmp_path
 
 @pytest.mark.slow
 def test_serve_helper_fails_naming_a_control_process_and_segment_left_behind(tmp_path):
-    """test that serve() does not hide a loop left running (here the server was SIGKILLed, so nobody stopped it): it fails naming the process and the segment, and removes them only then"""
+    """test that serve() does not hide a loop left running (here the server was SIGKILLed, so nobody
+    stopped it): it fails naming the process and the segment, and removes them only then"""
     with pytest.raises(AssertionError) as failure:
         with serve("--no-viser", recordings=str(tmp_path), cleanup_timeout_s=2.0) as (proc, _api, shm, _port):
             loop_pid = writer_pid(shm)
@@ -371,7 +380,8 @@ def test_serve_helper_fails_naming_a_control_process_and_segment_left_behind(tmp
 
 @pytest.mark.slow
 def test_serve_helper_with_keep_loop_stops_the_kept_loop_itself(tmp_path):
-    """test that with --keep-loop the loop outlives the server (serve() checks it) and that serve() then stops it by SIGTERM, leaving nothing"""
+    """test that with --keep-loop the loop outlives the server (serve() checks it) and that serve()
+    then stops it by SIGTERM, leaving nothing"""
     with serve("--no-viser", "--keep-loop", recordings=str(tmp_path)) as (proc, _api, shm, _port):
         loop_pid = writer_pid(shm)
     assert proc.returncode == 0
@@ -379,7 +389,8 @@ def test_serve_helper_with_keep_loop_stops_the_kept_loop_itself(tmp_path):
 
 
 def test_control_process_helper_uses_the_session_prefix():
-    """test that control_process() names its segment with this session's prefix and captures the process's output in a file"""
+    """test that control_process() names its segment with this session's prefix and captures the
+    process's output in a file"""
     with control_process("--no-rt", "--cpu-latency-us", "off") as (proc, client):
         assert client.seg.name.startswith(segment_prefix()) and client.seg.writer_pid == proc.pid
         assert "sealab control: sim backend" in wait_until(lambda: proc.log_path.read_text(), timeout_s=10)
@@ -433,7 +444,8 @@ def _run_inner_session(tmp_path: Path, code: str) -> subprocess.CompletedProcess
 
 @pytest.mark.slow
 def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path):
-    """test that a session whose test leaves a segment, a child process and an orphaned grandchild fails (exit 1) with each named and traced to the test, and that they are removed afterwards"""
+    """test that a session whose test leaves a segment, a child process and an orphaned grandchild
+    fails (exit 1) with each named and traced to the test, and that they are removed afterwards"""
     out = _run_inner_session(tmp_path, INNER_LEAKY)
     note = (tmp_path / "note").read_text().split() if (tmp_path / "note").exists() else []
     try:
@@ -459,7 +471,8 @@ def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path)
 
 @pytest.mark.slow
 def test_leak_check_passes_a_tidy_session_and_ignores_what_is_not_its_own(tmp_path):
-    """test that a session that removes what it made passes, and that another session's segment and process (this one's) are not counted as its leaks"""
+    """test that a session that removes what it made passes, and that another session's segment and
+    process (this one's) are not counted as its leaks"""
     mine = test_segment_name("other-session")
     with open(_path(mine), "wb") as f:
         f.write(bytes(4096))

@@ -897,7 +897,8 @@ class Streamer:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
                 return f"{name} must be a number in [{lo}, {hi:g}]"
         hist = msg.get("history_s", 0)
-        if isinstance(hist, bool) or not isinstance(hist, (int, float)) or not math.isfinite(hist) or not 0 <= hist <= 30:
+        if (isinstance(hist, bool) or not isinstance(hist, (int, float)) or not math.isfinite(hist)
+                or not 0 <= hist <= 30):
             return "history_s must be a number in [0, 30]"
         self.signals = list(sig)
         self.rate_hz = float(rate)
@@ -986,5 +987,5 @@ class Streamer:
             recv.cancel()
             try:
                 await recv
-            except (asyncio.CancelledError, WebSocketDisconnect, RuntimeError, Exception):  # noqa: BLE001
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001 - closing anyway: how the receiver ended is moot
                 pass

@@ -139,7 +139,8 @@ class ExperimentRunner:
                 recs = recs[(recs["seq"] >= seq0) & (recs["seq"] < seq0 + n_total)]
                 run["metrics"] = metrics_from_records(recs, scn)
                 run["samples"], run["drops"] = int(recs.size), int(n_total - recs.size)
-            run["metrics"] = {k: (v if isinstance(v, float) and math.isfinite(v) else None) for k, v in run["metrics"].items()}
+            run["metrics"] = {k: (v if isinstance(v, float) and math.isfinite(v) else None)
+                              for k, v in run["metrics"].items()}
             run["state"] = "done"
             run["progress"] = 1.0
         except Exception as exc:  # noqa: BLE001 - reported through the API
@@ -151,7 +152,7 @@ class ExperimentRunner:
             if self.recordings.active is not None and run.get("recording") == self.recordings.active_name:
                 try:
                     self.recordings.stop()
-                except Exception:  # noqa: BLE001
+                except Exception:  # noqa: BLE001 - already failed; report the run's own error
                     pass
         finally:
             run["finished_at"] = time.time()
@@ -209,7 +210,8 @@ def experiments_router() -> APIRouter:
             raise HTTPException(422, [{"loc": ["body"], "msg": str(exc.args[0] if exc.args else exc),
                                        "type": "value_error"}]) from None
         except KeyError as exc:
-            raise HTTPException(422, [{"loc": ["body", "preset"], "msg": str(exc.args[0]), "type": "value_error"}]) from None
+            raise HTTPException(422, [{"loc": ["body", "preset"], "msg": str(exc.args[0]),
+                                       "type": "value_error"}]) from None
         except RuntimeError as exc:
             raise HTTPException(409, str(exc)) from None
         if spec.wait:

@@ -141,9 +141,9 @@ class RecordingManager:
             rec = load_recording(path)
             summary = rec.metadata.get("sealab.summary", {})
             info = rec.metadata.get("sealab.recording", {})
-            out.update({"recording": False, "samples": _num(summary.get("samples")), "drops": _num(summary.get("drops")),
-                        "duration_s": _num(summary.get("duration_s")), "notes": info.get("notes", ""),
-                        "title": info.get("name", "")})
+            out.update({"recording": False, "samples": _num(summary.get("samples")),
+                        "drops": _num(summary.get("drops")), "duration_s": _num(summary.get("duration_s")),
+                        "notes": info.get("notes", ""), "title": info.get("name", "")})
         except Exception as exc:  # noqa: BLE001 - a crashed file is listed, with the reason
             out.update({"recording": False, "error": f"unreadable ({exc}); try `sealab recover`"})
             return out  # not remembered: it may still be being written

@@ -98,7 +98,8 @@ def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host:
         origin = ws.headers.get("origin")
         host = ws.headers.get("host", "")
         if (guard is not None and not guard(ws.headers, ws.query_params, ws.cookies)) or (
-                origin and origin.split("://", 1)[-1] != host and origin not in getattr(ws.app.state, "cors_origins", ())):
+                origin and origin.split("://", 1)[-1] != host
+                and origin not in getattr(ws.app.state, "cors_origins", ())):
             await ws.close(code=1008)
             return
         query = ws.url.query

@@ -45,7 +45,8 @@ async def _streams(port: int, n: int, seconds: float, counts: list[int]) -> None
     async def one(i: int) -> None:
         async with websockets.connect(f"ws://127.0.0.1:{port}/ws/stream", max_size=None) as ws:
             await ws.send(json.dumps({"signals": ["q_true_rad", "q_des_rad", "tau_m_applied_Nm", "tau_s_Nm",
-                                                  "d2_hat_rad_s2", "lateness_ns"], "rate_hz": 30, "buckets_per_s": 400}))
+                                                  "d2_hat_rad_s2", "lateness_ns"],
+                                      "rate_hz": 30, "buckets_per_s": 400}))
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 try:
@@ -178,7 +179,8 @@ def bench_load(args: Any) -> dict[str, Any]:
 
 
 def _slope(samples_mb: list[float]) -> float:
-    """Least-squares slope of memory samples taken every 5 s, MB per minute (after the first minute's warm-up if long enough)."""
+    """Least-squares slope of memory samples taken every 5 s, MB per minute (after the first
+    minute's warm-up if long enough)."""
     y = np.asarray(samples_mb, dtype=float)
     if y.size > 24:
         y = y[12:]

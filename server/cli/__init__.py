@@ -69,7 +69,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         from server.analysis.plotting import plot_run
 
         plot_run(result.signals, mode=scn.mode, title=f"{scn.name}: {scn.description}", path=args.plot,
-                 window_s=scn.metrics_window(), metrics={k: metrics[k] for k in ("rms_error", "hf_torque_rms", "peak_torque")})
+                 window_s=scn.metrics_window(),
+                 metrics={k: metrics[k] for k in ("rms_error", "hf_torque_rms", "peak_torque")})
     if args.json:
         print(json.dumps(json_safe({"preset": args.preset, "params": scn.params(), "metrics": metrics})))
     else:

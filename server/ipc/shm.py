@@ -170,7 +170,7 @@ _S = {name: _field_offset(STATUS_DTYPE, name) for name in STATUS_DTYPE.names}
 
 def _untrack(shm: SharedMemory) -> None:
     """Take ``shm`` out of this process's resource tracker (Python < 3.13 always tracks)."""
-    resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+    resource_tracker.unregister(shm._name, "shared_memory")
 
 
 def _open_shm(name: str, *, create: bool = False, size: int = 0) -> SharedMemory:
@@ -188,7 +188,7 @@ def _unlink_shm(shm: SharedMemory) -> None:
     """Unlink ``shm`` by name, keeping the resource tracker's books balanced."""
     if getattr(shm, "_track", True):
         # SharedMemory.unlink() unregisters; register first so the tracker is not confused.
-        resource_tracker.register(shm._name, "shared_memory")  # noqa: SLF001
+        resource_tracker.register(shm._name, "shared_memory")
     shm.unlink()
 
 
@@ -811,7 +811,7 @@ class StateSegment:
             raise ValueError(f"command is {len(data)} bytes, capacity {CMD_PAYLOAD_CAPACITY}")
         shm = self._require_open()
         with self._send_lock:
-            fcntl.flock(shm._fd, fcntl.LOCK_EX)  # noqa: SLF001
+            fcntl.flock(shm._fd, fcntl.LOCK_EX)
             try:
                 seq = self._cmd_seq.value
                 if seq & 1:  # a sender died mid-write: restore an even count first
@@ -824,7 +824,7 @@ class StateSegment:
                 self._cmd_version.value = version
                 self._cmd_seq.value = seq + 2  # even: consistent
             finally:
-                fcntl.flock(shm._fd, fcntl.LOCK_UN)  # noqa: SLF001
+                fcntl.flock(shm._fd, fcntl.LOCK_UN)
         return int(version)
 
     def command_pending(self) -> bool:
@@ -1067,7 +1067,7 @@ def bench_shm(duration_s: float = 3.0) -> dict[str, float]:
         rec = seg.next_record()
         n = 200_000
         t0 = time.perf_counter_ns()
-        for i in range(n):
+        for _ in range(n):
             seg.commit()
         results["commit_us"] = (time.perf_counter_ns() - t0) / n / 1e3
         x = 0.5

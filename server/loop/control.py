@@ -488,7 +488,8 @@ class ControlLoop:
         version, actions, status, message, kinds = self._ready.popleft()
         if actions is not None and self.fault and any(k not in self._FAULT_OK for k in kinds):
             # a fault latched between preparing and applying: refuse, and re-base the shadow
-            status, message, actions = ACK_REFUSED, f"refused: fault latched ({', '.join(fault_names(self.fault))})", None
+            status, message = ACK_REFUSED, f"refused: fault latched ({', '.join(fault_names(self.fault))})"
+            actions = None
             self._shadow = {"config": self.stack.config, "safety": self.safety}
         if actions is not None:
             try:
@@ -786,7 +787,7 @@ def run_process(args: argparse.Namespace) -> int:
     cpu_latency_us = _cpu_latency(args.cpu_latency_us)  # bad input: refused before anything starts
     stop_flag = {"stop": False}
 
-    def _stop(signum, frame):  # noqa: ARG001
+    def _stop(signum, frame):
         stop_flag["stop"] = True
 
     signal.signal(signal.SIGTERM, _stop)

@@ -160,7 +160,7 @@ def record_filler(source: str) -> Any:
         raise ValueError(f"no record field comes from {source!r}")
     code = f"def fill_from_{source}(rec, obj):\n" + "\n".join(body) + "\n"
     namespace: dict[str, Any] = {}
-    exec(compile(code, f"<record_filler {source}>", "exec"), namespace)  # noqa: S102 - code from the table above
+    exec(compile(code, f"<record_filler {source}>", "exec"), namespace)  # code from the table above
     return namespace[f"fill_from_{source}"]
 
 

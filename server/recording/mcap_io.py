@@ -400,7 +400,7 @@ class RecordingWriter:
         block_records: int = 2000,
     ) -> None:
         self.path = Path(path)
-        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
+        self._file: IO[bytes] = open(self.path, "wb")  # closed in finish()
         self._mcap = Writer(self._file, chunk_size=_CHUNK_SIZE, compression=CompressionType.ZSTD)
         self.clock_offset_ns = int(clock_offset_ns)
         self._plot_every = max(1, round(tick_rate_hz / plot_rate_hz)) if plot_rate_hz > 0 else 0

@@ -55,7 +55,7 @@ def chromium_missing() -> str | None:
     if not os.path.exists(CHROMIUM):
         return f"{CHROMIUM} not found (apt-get install -y chromium)"
     try:
-        import playwright.sync_api  # noqa: F401
+        import playwright.sync_api  # noqa: F401 - only whether it imports
     except ImportError:
         return "playwright (python) is not installed (pip install -e '.[test]')"
     return None

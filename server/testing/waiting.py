@@ -33,7 +33,7 @@ def wait_until(cond: Callable[[], T], *, timeout_s: float, describe: Callable[[]
             if value:
                 return value
             last_exc = None
-        except Exception as exc:  # the condition may be evaluated before the thing exists
+        except Exception as exc:  # noqa: BLE001 - the condition may be evaluated before the thing exists
             last_exc = exc
         if time.monotonic() >= deadline:
             break
@@ -42,7 +42,7 @@ def wait_until(cond: Callable[[], T], *, timeout_s: float, describe: Callable[[]
     if describe is not None:
         try:
             seen = describe()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - a failing describe() must not hide the timeout
             seen = f"(describe() failed: {exc!r})"
     msg = f"{what} not met within {timeout_s} s"
     if last_exc is not None:
