@@ -28,6 +28,7 @@ from collections.abc import Iterator
 import httpx
 
 from server.ipc.shm import StateSegment, pid_alive
+from server.testing.browser import cmdline
 from server.testing.waiting import WaitTimeout, wait_until
 
 from .loop_helpers import (
@@ -128,18 +129,10 @@ def descendants(pid: int) -> list[int]:
 
 
 def _left_behind(shm: str, pids: list[int]) -> list[str]:
-    left = [f"process {p} ({_cmdline(p)})" for p in pids if pid_alive(p)]
+    left = [f"process {p} ({cmdline(p)})" for p in pids if pid_alive(p)]
     if segment_exists(shm):
         left.append(f"segment /dev/shm/{shm}")
     return left
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()[:200]
-    except OSError:
-        return "?"
 
 
 def _kill(pids: list[int], shm: str) -> None:

@@ -11,6 +11,7 @@ import pytest
 
 from server.ipc.shm import StateSegment, pid_alive, remove_stale_segments
 from server.recording.mcap_io import read_recording, recover
+from server.testing.browser import cmdline
 from server.testing.waiting import wait_until
 
 from .loop_helpers import output_tail, popen_logged, segment_exists, test_segment_name
@@ -126,10 +127,10 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
         assert r.status_code == 200, r.text
         loop_pid = _control_pid(shm)
         def recorders() -> list[int]:
-            return [p for p in _children(proc.pid) if "server.recording.recorder" in _cmdline(p)]
+            return [p for p in _children(proc.pid) if "server.recording.recorder" in cmdline(p)]
 
         recorder = wait_until(recorders, timeout_s=20, what="the recorder process running",
-                              describe=lambda: {p: _cmdline(p) for p in _children(proc.pid)})
+                              describe=lambda: {p: cmdline(p) for p in _children(proc.pid)})
         children = [loop_pid, *recorder]
         assert loop_pid in _children(proc.pid)
         everything = descendants(proc.pid)  # with their helpers (Python's resource trackers)
@@ -209,14 +210,6 @@ def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_
                 p.wait()
         if dev.stdout is not None:
             dev.stdout.close()
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 def _children(pid: int) -> list[int]:

@@ -1,7 +1,7 @@
 """The panel's JavaScript against the server's definitions, without a browser.
 
 - ``web/js/core/protocol.js`` (evaluated in node) holds the stream-frame header as one table;
-  it must equal the server's ``struct`` (``server.api.app._HEADER``, ``STREAM_MAGIC``), and its
+  it must equal the server's ``struct`` (``server.protocol.frames.STREAM_HEADER``, ``STREAM_MAGIC``), and its
   reader must decode a header the server packed.  Its list of stream-computed signals must
   be the server's (``Streamer.DERIVED``), and its catalogue built from ``GET /api/signals``.
 - ``web/js/panels/*.js`` import only ``../core/``; core imports only core (and the uPlot URL,
@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from server.api.app import _HEADER, STREAM_MAGIC, Streamer, create_app
+from server.api.app import Streamer, create_app
+from server.protocol.frames import STREAM_HEADER as _HEADER
+from server.protocol.frames import STREAM_HEADER_FIELDS, STREAM_MAGIC
 from server.protocol.layout import RECORD_FIELDS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -114,7 +116,7 @@ def test_frame_header_table_equals_server_struct(js):
         else:
             assert f["type"] == STRUCT_TO_JS[code], f"{f['name']}: {f['type']} vs struct code {code}"
     assert js["FRAME_MAGIC"] == int.from_bytes(STREAM_MAGIC, "little")
-    assert [f["name"] for f in table] == list(SAMPLE)
+    assert [f["name"] for f in table] == [name for name, _ in STREAM_HEADER_FIELDS] == list(SAMPLE)
 
 
 def test_js_reads_a_header_the_server_packed(js):

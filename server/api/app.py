@@ -16,10 +16,10 @@ import asyncio
 import json
 import logging
 import math
-import struct
 import threading
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -32,21 +32,20 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from control_core.limits import CHOICES, PARAM_LIMITS, check_updates
-from control_core.params import NominalModel, ParameterError
+from control_core.params import NominalModel, ParameterError, PlantParams, SafetyLimits
 from control_core.references import MAX_WAYPOINTS, ReferenceError, reference_from_dict
 from control_core.scenario import PRESETS
 from server import settings
 from server.ipc.client import CommandRejected, LoopClient
 from server.protocol.commands import ACK_INVALID, fault_names
+from server.protocol.frames import STREAM_HEADER, STREAM_MAGIC
 from server.protocol.layout import RECORD_FIELDS
 
 __all__ = ["create_app", "Hub"]
 
 log = logging.getLogger("sealab.server")
 
-STREAM_MAGIC = b"SLB1"
 TOKEN_COOKIE = "sealab_token"
-_HEADER = struct.Struct("<4sIIIQQ")
 
 
 # -- the connection to the control process -------------------------------------------------
@@ -461,14 +460,14 @@ def preview_reference(body: PreviewBody, status: dict[str, Any] | None) -> dict[
                        k=cfg.get("nominal.k", NominalModel().k))
     sim = (status or {}).get("sim") or {}
     weight = float(sim.get("weight_kg", 0.0) or 0.0)
-    tau_max = float(cfg.get("tau_max_Nm", 8.0))
+    tau_max = float(cfg.get("tau_max_Nm", PlantParams().tau_max_Nm))
     warnings: list[str] = []
     if body.kind == "position":
-        mgl = weight * 9.81 * 0.05
+        mgl = replace(PlantParams(), weight_kg=weight).gravity_Nm  # the plant's own m·g·l
         # τ_m ≈ (J_l + J_m) q̈ + J_m J_l q⁗ / k + m g l cos q   (nominal model, spring quasi-static)
         torque = (nom.J_l + nom.J_m) * v[2] + nom.J_m * nom.J_l * v[4] / nom.k + mgl * np.cos(v[0])
         safety = (status or {}).get("safety", {})
-        lo, hi = safety.get("q_min_rad", -3.0), safety.get("q_max_rad", 3.0)
+        lo, hi = safety.get("q_min_rad", SafetyLimits().q_min_rad), safety.get("q_max_rad", SafetyLimits().q_max_rad)
         if v[0].min() < lo or v[0].max() > hi:
             warnings.append(f"the trajectory leaves the position limits [{lo}, {hi}] rad")
     else:
@@ -932,7 +931,8 @@ class Streamer:
         recs = recs[: nb * k]
         self.seq = int(recs["seq"][-1]) + 1
         t = recs["t_s"][::k].astype("<f8")
-        parts = [_HEADER.pack(STREAM_MAGIC, len(self.signals), nb, k, int(recs["seq"][-1]), self.lost), t.tobytes()]
+        header = STREAM_HEADER.pack(STREAM_MAGIC, len(self.signals), nb, k, int(recs["seq"][-1]), self.lost)
+        parts = [header, t.tobytes()]
         self.lost = 0
         for name in self.signals:
             src = self.DERIVED[name](recs) if name in self.DERIVED else recs[name]

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import struct
 import sys
 import tempfile
 import time
@@ -43,6 +42,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from server.protocol.frames import STREAM_HEADER, STREAM_MAGIC
 
 #: what the panel subscribes to (web/js/plots.js STREAM_SIGNALS) and how (web/js/main.js)
 PANEL_SIGNALS = [
@@ -107,8 +108,8 @@ def ws_latency(url: str, seg: Any, seconds: float) -> dict[str, Any]:
             now = time.monotonic_ns()
             if isinstance(msg, str):
                 continue
-            magic, _s, _b, _k, seq, n_lost = struct.unpack_from("<4sIIIQQ", msg, 0)
-            if magic != b"SLB1":
+            magic, _s, _b, _k, seq, n_lost = STREAM_HEADER.unpack_from(msg, 0)
+            if magic != STREAM_MAGIC:
                 continue
             frames += 1
             lost += n_lost

@@ -98,7 +98,8 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _cmdline(pid: int) -> str:
+def cmdline(pid: int) -> str:
+    """The command line of process ``pid`` (at most 200 characters; "?" if it is gone)."""
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
             return f.read().replace(b"\0", b" ").decode(errors="replace").strip()[:200]
@@ -209,7 +210,7 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline and (any(_alive(p) for p in pids) or os.path.exists(f"/dev/shm/{shm}")):
             time.sleep(0.05)
-        left += [f"pid {p} ({_cmdline(p)}) still running" for p in sorted(pids) if _alive(p)]
+        left += [f"pid {p} ({cmdline(p)}) still running" for p in sorted(pids) if _alive(p)]
         if os.path.exists(f"/dev/shm/{shm}"):
             left.append(f"segment /dev/shm/{shm} not removed")
         for pid in pids:  # nothing outlives the test, whatever happened

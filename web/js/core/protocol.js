@@ -1,7 +1,7 @@
 // The contract with the server that the browser must know by heart: the binary stream-frame
 // header and the signals the stream computes itself.  No imports and no DOM, so that
 // tests/test_web_protocol.py can evaluate this file in node and hold it equal to the
-// server's definition (server/api/app.py: STREAM_MAGIC, _HEADER = struct.Struct("<4sIIIQQ")).
+// server's definition (server/protocol/frames.py: STREAM_MAGIC, STREAM_HEADER).
 // Layout documented in docs/api.md "Live stream".
 
 /** Header of every binary frame of WebSocket /ws/stream: little-endian, fixed size. */
