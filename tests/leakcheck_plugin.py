@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server.ipc.shm import CLEANUP_PREFIX_ENV, SHM_DIR
-from server.protocol.layout import HEADER_DTYPE, MAGIC
+from server.ipc.shm import CLEANUP_PREFIX_ENV, SHM_DIR, read_header
+from server.protocol.layout import MAGIC
 
 TOKEN_ENV = "SEALAB_TEST_SESSION"
 """Environment variable holding the session token (inherited by every subprocess)."""
@@ -159,22 +159,12 @@ def _stat(pid: int) -> tuple[int, int, bytes] | None:
 
 
 def _header(path: str) -> tuple[np.void, int] | None:
-    """(header, file size) of a SEA Lab segment file, None for anything else."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError:
+    """(header, file size) of a SEA Lab segment file (the product's own reader), None for
+    anything else."""
+    got = read_header(path)
+    if got is None or int(got[0]["magic"]) != MAGIC:
         return None
-    try:
-        size = os.fstat(fd).st_size
-        data = os.pread(fd, HEADER_DTYPE.itemsize, 0)
-    except OSError:
-        return None
-    finally:
-        os.close(fd)
-    if len(data) < HEADER_DTYPE.itemsize:
-        return None
-    h = np.frombuffer(data, HEADER_DTYPE)[0]
-    return (h, size) if int(h["magic"]) == MAGIC else None
+    return got[0], got[1].st_size
 
 
 @dataclass

@@ -101,6 +101,7 @@ __all__ = [
     "StateSegment",
     "bench_shm",
     "pid_alive",
+    "read_header",
     "remove_stale_segments",
 ]
 
@@ -284,7 +285,7 @@ class RemovedSegment(NamedTuple):
         )
 
 
-def _read_header(path: str) -> tuple[np.void, os.stat_result] | None:
+def read_header(path: str) -> tuple[np.void, os.stat_result] | None:
     """The header of the regular file ``path`` and its stat, or None if it is not a regular
     file big enough for a segment, or cannot be read.  Reads only; maps nothing."""
     try:
@@ -354,7 +355,7 @@ def remove_stale_segments(
             if not entry.startswith(prefix) or "/" in entry:
                 continue
             path = os.path.join(shm_dir, entry)
-            got = _read_header(path)
+            got = read_header(path)
             if got is None:
                 continue
             header, st = got
