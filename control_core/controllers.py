@@ -90,6 +90,11 @@ class ControlStack:
         self._pending_reinit = True
         self._blend_request: bool = False
         self._seed_integral = True
+        #: torque-rate limit while a controller engages, N·m/s (None: none, as in the paper's
+        #: simulations); the loop sets it from ``ApproachSettings``
+        self.engage_rate_Nm_s: float | None = None
+        self.engage_s = 0.05  #: how long the rate limit holds after an engagement, s
+        self._engage_left = 0  #: ticks of rate limiting left
         self._build()
 
     # -- configuration ----------------------------------------------------------------
@@ -154,13 +159,49 @@ class ControlStack:
             self._derive()
 
     def set_mode(self, mode: str) -> None:
-        """Switch to "idle" (zero torque), "position" or "force", bumplessly."""
+        """Switch to "idle" (zero torque), "position" or "force", bumplessly: the observers
+        run in every mode, so their estimates carry on without a step; the reference is
+        blended from where the actuator is; a Continuous-SMC integral starts from the
+        torque of the previous tick; and for ``engage_s`` the torque moves at most at
+        ``engage_rate_Nm_s`` (when set).  Idle is zero torque at once."""
         if mode not in MODES:
             raise ParameterError(f"mode must be one of {MODES}, got {mode!r}")
         if mode != self.mode:
             self.mode = mode
-            self._pending_reinit = True
             self._blend_request = True
+            self.engage()
+
+    def engage(self, *, rate_limit: bool = True) -> None:
+        """Start an engagement: the Continuous-SMC integral is seeded from the previous
+        torque and (``rate_limit``) the torque-rate limit holds for ``engage_s``.  Without
+        it the controller starts as in the paper's simulations (``sealab sim``)."""
+        self._tau_int = 0.0
+        self._seed_integral = True
+        rate = self.engage_rate_Nm_s
+        off = rate is None or self.mode == "idle" or not rate_limit
+        self._engage_left = 0 if off else int(round(self.engage_s / self.T))
+
+    def take_state(self, old: ControlStack) -> None:
+        """Carry on from ``old``, the stack this one replaces on a running actuator (a new
+        experiment's controller): the torque history (so the engagement's rate limit starts
+        from the torque applied), and, where the sensor filters and the nominal model are
+        the same, the filters' and observers' states (no step in the velocity and
+        disturbance estimates).  Call before the first :meth:`step`."""
+        self._tau_prev, self._tau_prev2 = old._tau_prev, old._tau_prev2
+        c, o = self.config, old.config
+        if c.sensors != o.sensors or c.tick_rate_hz != o.tick_rate_hz:
+            return
+        self.dq, self.dth, self.ddth, self.ddq = old.dq, old.dth, old.ddth, old.ddq
+        if c.nominal != o.nominal:
+            return
+        self.f_ul, self.f_um, self.f_uf = old.f_ul, old.f_um, old.f_uf
+        self.obs_l, self.obs_m, self.obs_f = old.obs_l, old.obs_m, old.obs_f
+        if c.observer != o.observer:
+            self.obs_l.set_bandwidth(c.observer.g_dob_rad_s)
+            self.obs_m.set_bandwidth(c.observer.g_dob_rad_s)
+            self.obs_f.set_bandwidth(c.observer.g_force_dob_rad_s)
+        self._ul_prev, self._um_prev = old._ul_prev, old._um_prev
+        self._pending_reinit = old._pending_reinit
 
     def restart_measurements(self) -> None:
         """The actuator was moved without the controller (a simulator reset): the velocity
@@ -260,6 +301,17 @@ class ControlStack:
             tau, sat = -lim, True
         elif tau != tau:
             tau = 0.0
+        if self._engage_left:
+            self._engage_left -= 1
+            if mode == "idle":
+                self._engage_left = 0
+            else:
+                d = self.engage_rate_Nm_s * self.T
+                prev = self._tau_prev
+                if tau > prev + d:
+                    tau = prev + d
+                elif tau < prev - d:
+                    tau = prev - d
         o.tau_cmd_Nm = tau_cmd
         o.tau_Nm = tau
         o.saturated = sat

@@ -2,6 +2,9 @@
 
 Backends are picked by name from :data:`BACKENDS`, a lazy registry: :func:`create_backend`
 imports only the module of the backend asked for, so the simulator never imports python-can.
+Each backend class declares its command-line options (:attr:`Backend.options`) and builds
+itself from their values (:meth:`Backend.from_options`); the command line builds its
+arguments from this registry without knowing any backend.
 """
 
 from __future__ import annotations
@@ -9,11 +12,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from hardware.base import Backend, BackendState, Feedback, Status
+from hardware.base import Backend, BackendOption, BackendState, Feedback, SimulatorControls, Status
 from hardware.errors import (
     BackendError,
     BackendInitError,
     BackendIOError,
+    BackendOptionError,
     BackendStateError,
     BackendTimeoutError,
 )
@@ -24,10 +28,13 @@ __all__ = [
     "BackendError",
     "BackendIOError",
     "BackendInitError",
+    "BackendOption",
+    "BackendOptionError",
     "BackendState",
     "BackendStateError",
     "BackendTimeoutError",
     "Feedback",
+    "SimulatorControls",
     "Status",
     "backend_class",
     "create_backend",

@@ -33,6 +33,16 @@ Subclass contract (write only these; call ``super().__init__()`` from ``__init__
         def _close(self) -> None: ...           # release; tolerate a partial _open
         def _resume(self) -> None: ...          # optional: re-arm after a safe stop/fault
 
+Options (what a user may set from the command line) are data, declared by each backend
+class in :attr:`Backend.options` as :class:`BackendOption` items (name, type, default, help,
+choices); :meth:`Backend.from_options` builds the backend from their values.  The command line
+(``server/cli``) turns every registered backend's options into arguments; this package never
+parses arguments itself.
+
+A simulated actuator also has the controls of :class:`SimulatorControls` (environment,
+disturbances, weight, the human's hand, reset); :meth:`Backend.simulator` returns them, or
+``None`` for real hardware.
+
 Errors inside the hooks: raise :class:`~hardware.errors.BackendIOError` for a failed
 transfer (the base marks the backend FAULTED and safe-stops it),
 :class:`~hardware.errors.BackendTimeoutError` for a missing answer (state unchanged), and
@@ -46,20 +56,30 @@ from __future__ import annotations
 
 import abc
 import enum
+import inspect
+import json
 import math
+import re
 import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from hardware.errors import (
     BackendError,
     BackendInitError,
     BackendIOError,
+    BackendOptionError,
     BackendStateError,
     BackendTimeoutError,
 )
 
-__all__ = ["Backend", "BackendState", "Feedback", "Status"]
+if TYPE_CHECKING:
+    from control_core.disturbances import Disturbance
+    from control_core.params import PlantParams
+    from control_core.plant import Environment, Plant
+
+__all__ = ["Backend", "BackendOption", "BackendState", "Feedback", "SimulatorControls", "Status", "json_object"]
 
 
 class BackendState(enum.Enum):
@@ -108,6 +128,147 @@ class Feedback:
     """Torque of the environment (wall, human) on the link, N·m (simulator only)."""
 
 
+def json_object(text: str) -> dict[str, Any]:
+    """A :attr:`BackendOption.type` for a JSON object given as text (``'{"type": "wall"}'``)."""
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise ValueError(f"not valid JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"a JSON object is needed, got {type(value).__name__}")
+    return value
+
+
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+
+
+@dataclass(frozen=True, slots=True)
+class BackendOption:
+    """One option a backend takes from the command line, as data (the CLI makes it an argument).
+
+    ``type`` parses the command-line text: ``str``, ``int``, ``float``, ``bool`` (a switch with
+    a ``--no-`` form), or a function of one string that raises ``ValueError`` (e.g.
+    :func:`json_object`).  ``default`` is the constructor's default (shown in the help); an
+    option not given is not passed, so the constructor's own default applies.  Backends that
+    declare the same ``flag`` share one argument (its ``type`` must be the same).
+    """
+
+    name: str
+    """The constructor keyword (``node_id``)."""
+    type: Callable[[str], Any]
+    help: str
+    """One line, with units."""
+    default: Any = None
+    choices: tuple[Any, ...] | None = None
+    flag: str = ""
+    """The command-line flag; default ``--`` + name with ``_`` → ``-`` (``--node-id``)."""
+    metavar: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.flag:
+            object.__setattr__(self, "flag", "--" + self.name.replace("_", "-"))
+        if not self.flag.startswith("--"):
+            raise ValueError(f"option {self.name!r}: flag must start with '--', got {self.flag!r}")
+
+    @property
+    def type_name(self) -> str:
+        """``int``, ``float``, ... or the parser function's name."""
+        return getattr(self.type, "__name__", str(self.type))
+
+    def parse(self, value: Any) -> Any:
+        """The option's value from command-line text, or from a JSON value (``--backend-options``).
+
+        Raises:
+            BackendOptionError: the value does not parse or is not among the choices; the
+                message names :attr:`flag`.
+        """
+        t = self.type
+        if isinstance(value, str) and t is not str:
+            text = value.strip()
+            if t is bool:
+                if text.lower() not in _TRUE + _FALSE:
+                    raise BackendOptionError(f"{self.flag}: expected true or false, got {value!r}", option=self.flag)
+                value = text.lower() in _TRUE
+            else:
+                try:
+                    value = t(text)
+                except (ValueError, TypeError) as exc:
+                    detail = f" ({exc})" if t not in (int, float) else ""
+                    raise BackendOptionError(f"{self.flag}: invalid {self.type_name} value {value!r}{detail}",
+                                             option=self.flag) from None
+        if t in (int, float, bool):
+            ok = isinstance(value, bool) if t is bool else (
+                isinstance(value, (int, float)) and not isinstance(value, bool))
+            if t is int and ok and isinstance(value, float):
+                ok = value.is_integer()
+            if not ok:
+                raise BackendOptionError(f"{self.flag}: expected {self.type_name}, got {value!r}", option=self.flag)
+            value = t(value)
+            if t is float and not math.isfinite(value):
+                raise BackendOptionError(f"{self.flag}: must be finite, got {value!r}", option=self.flag)
+        if self.choices is not None and value not in self.choices:
+            allowed = ", ".join(map(str, self.choices))
+            raise BackendOptionError(f"{self.flag}: must be one of {allowed}, got {value!r}", option=self.flag)
+        return value
+
+
+class SimulatorControls(abc.ABC):
+    """The controls of a simulated actuator beyond read/write: the environment, injected
+    disturbances, the link weight, the human's hand, a reset.  The control loop calls them
+    from its command preparation (``make_plant``, off the tick) and at the start of a tick
+    (the others); :meth:`Backend.simulator` gives them.  Implemented by
+    :class:`~hardware.sim.SimBackend` and the emulated CAN device
+    (:class:`~hardware.emulated_device.EmulatedSeaDevice`, thread-safe)."""
+
+    resets_presets: bool = True
+    """Whether a preset resets this actuator to its start by default (the simulator: as
+    ``sealab sim``).  An emulated device stands in for hardware: it starts where it is, through
+    the approach, unless a reset is asked for."""
+
+    @property
+    @abc.abstractmethod
+    def plant_params(self) -> PlantParams:
+        """The true plant's parameters."""
+
+    @abc.abstractmethod
+    def make_plant(self, params: PlantParams) -> Plant:
+        """Build (not install) a plant with ``params`` for this tick rate: the costly part
+        of :meth:`set_plant`, safe outside the tick."""
+
+    @abc.abstractmethod
+    def set_plant(self, params: PlantParams | Plant) -> None:
+        """Replace the true plant, keeping the state and the time."""
+
+    @abc.abstractmethod
+    def set_weight(self, weight_kg: float) -> None:
+        """Attach (> 0) or remove (0) the link weight, kg."""
+
+    @abc.abstractmethod
+    def set_environment(self, env: dict | Environment) -> None:
+        """Free motion, a wall or a human (JSON form or an Environment)."""
+
+    @abc.abstractmethod
+    def set_human_hold(self, q_rad: float | None) -> None:
+        """Hold the human's hand at ``q_rad`` (rad); ``None`` releases it."""
+
+    @abc.abstractmethod
+    def inject(self, spec: dict[str, Any] | Disturbance, *, relative: bool = True) -> Disturbance:
+        """Add a disturbance (its times relative to now unless ``relative`` is False)."""
+
+    @abc.abstractmethod
+    def clear_disturbances(self) -> None:
+        """Remove every injected disturbance."""
+
+    @abc.abstractmethod
+    def reset_state(self, q0_rad: float = 0.0) -> None:
+        """Put the actuator at rest at ``q0_rad`` (rad); the next read returns that state."""
+
+    @abc.abstractmethod
+    def describe(self) -> dict[str, Any]:
+        """The simulator's state for the status (plant, environment, disturbances, time)."""
+
+
 _OPEN_STATES = (BackendState.ACTIVE, BackendState.SAFE_STOPPED, BackendState.FAULTED)
 
 
@@ -121,6 +282,9 @@ class Backend(abc.ABC):
 
     name: ClassVar[str] = "backend"
     """Registry name of the backend class."""
+
+    options: ClassVar[tuple[BackendOption, ...]] = ()
+    """What the backend takes from the command line (see :meth:`from_options`)."""
 
     _state: BackendState = BackendState.CREATED  # class default: harmless if __init__ is skipped
     fault_reason: str = ""
@@ -154,6 +318,54 @@ class Backend(abc.ABC):
 
     def _resume(self) -> None:  # noqa: B027 - optional hook
         """Re-arm after a safe stop or a fault; raise to refuse. Default: nothing to do."""
+
+    # ------------------------------------------------------------------ building
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any] | None = None, *, tick_rate_hz: float) -> Backend:
+        """Build (not open) this backend from option values by name, at ``tick_rate_hz`` (Hz).
+
+        A declared option's value is parsed by it (:meth:`BackendOption.parse`: command-line
+        text or a JSON value); other names the constructor accepts pass as they are (the
+        ``--backend-options`` escape hatch).
+
+        Raises:
+            BackendOptionError: a name the backend does not take, a bad value, or a value the
+                constructor refuses; the message and ``option`` name the option.
+        """
+        declared = {o.name: o for o in cls.options}
+        params = inspect.signature(cls.__init__).parameters
+        takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+        named = {n for n, p in params.items()
+                 if n != "self" and p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)}
+        kwargs: dict[str, Any] = {}
+        for key, value in (options or {}).items():
+            if key == "tick_rate_hz":
+                raise BackendOptionError("tick_rate_hz is the loop's tick rate (--rate), not a backend option",
+                                         option=key)
+            if key in declared:
+                kwargs[key] = declared[key].parse(value)
+            elif key in named or takes_any:
+                kwargs[key] = value
+            else:
+                known = ", ".join(sorted(declared)) or "none"
+                raise BackendOptionError(f"the {cls.name} backend has no option {key!r} (its options: {known})",
+                                         option=key)
+        if "tick_rate_hz" in named or takes_any:
+            kwargs["tick_rate_hz"] = tick_rate_hz
+        try:
+            return cls(**kwargs)
+        except (ValueError, TypeError, KeyError) as exc:
+            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+            culprit = next((o for o in cls.options if o.name in kwargs and re.search(rf"\b{o.name}\b", str(msg))),
+                           None)
+            if culprit is not None:
+                raise BackendOptionError(f"{culprit.flag}: {msg}", option=culprit.flag) from exc
+            raise BackendOptionError(f"the {cls.name} backend refused its options: {msg}") from exc
+
+    def simulator(self) -> SimulatorControls | None:
+        """The simulator controls of this backend, or ``None`` (real hardware: the default)."""
+        return None
 
     # ------------------------------------------------------------------ public API
 

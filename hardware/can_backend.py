@@ -23,8 +23,11 @@ FAULTED each ``read()`` sends a zero-torque keep-alive command, so feedback keep
 :class:`EmulatedCanBackend` is a CanBackend wired to an
 :class:`~hardware.emulated_device.EmulatedSeaDevice` on a private ``virtual`` channel: the
 whole protocol, the bus timing and the device watchdog, with the simulator behind it
-(``backend.device`` has the simulator controls of SimBackend, and the feedback carries the
-simulator's true signals).
+(``backend.simulator()`` is the device, with the simulator controls of SimBackend, and the
+feedback carries the simulator's true signals).
+
+Both declare their command-line options (:data:`CAN_OPTIONS`, :data:`EMULATED_CAN_OPTIONS`;
+``sealab serve --help``).
 """
 
 from __future__ import annotations
@@ -32,13 +35,13 @@ from __future__ import annotations
 import math
 import random
 import time
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from control_core.params import SensorParams
-from hardware.base import Backend, BackendState, Feedback, Status
+from hardware.base import Backend, BackendOption, BackendState, Feedback, Status
 from hardware.can_protocol import (
     LINK_COUNT_BITS,
     MOTOR_COUNT_BITS,
@@ -62,10 +65,37 @@ from hardware.can_protocol import (
     frame_id,
 )
 from hardware.errors import BackendInitError, BackendIOError, BackendStateError, BackendTimeoutError
+from hardware.sim import SIM_OPTIONS
 
-__all__ = ["CanBackend", "CanStats", "EmulatedCanBackend", "bus_config"]
+if TYPE_CHECKING:
+    from hardware.emulated_device import EmulatedSeaDevice
+
+__all__ = ["CAN_OPTIONS", "CanBackend", "CanStats", "EMULATED_CAN_OPTIONS", "EmulatedCanBackend", "bus_config"]
 
 DEFAULT_BITRATE = 1_000_000
+
+_INTERFACE = BackendOption(
+    "interface", str, "python-can interface: socketcan, pcan, kvaser, slcan, virtual, sealab-tcp, ... (not set: "
+    "python-can's configuration, CAN_INTERFACE or ~/.canrc)", flag="--can-interface", metavar="NAME")
+_CHANNEL = BackendOption("channel", str, "python-can channel, e.g. can0 (not set: python-can's configuration; "
+                         "can-emulated: a private virtual channel)", flag="--can-channel", metavar="CHANNEL")
+_BITRATE = BackendOption("bitrate", int, "CAN bit rate, bit/s (also the bus-load figure's)", flag="--bitrate",
+                         metavar="BIT_S")
+CAN_OPTIONS = (
+    _INTERFACE,
+    _CHANNEL,
+    _BITRATE,
+    BackendOption("node_id", int, "the driver's node id, 1..15", default=1, flag="--can-node-id", metavar="N"),
+    BackendOption("watchdog_timeout_s", float, "the device's command watchdog, s", default=0.050,
+                  flag="--can-watchdog-timeout-s", metavar="S"),
+    BackendOption("feedback_timeout_s", float, "an answer is missing this long after its command, s "
+                  "(not set: 1.2 tick periods)", flag="--can-feedback-timeout-s", metavar="S"),
+    BackendOption("max_missed", int, "missing answers in a row that fault the backend", default=40,
+                  flag="--can-max-missed", metavar="N"),
+    BackendOption("tau_max_Nm", float, "torque limit the device is configured to enforce, N·m (link side)",
+                  default=8.0, flag="--can-tau-max-Nm", metavar="NM"),
+)
+"""The CAN backend's command-line options."""
 
 
 def bus_config(interface: str | None = None, channel: str | int | None = None, bitrate: int | None = None,
@@ -147,6 +177,7 @@ class CanBackend(Backend):
     """
 
     name = "can"
+    options = CAN_OPTIONS
 
     def __init__(self, *, interface: str | None = None, channel: str | int | None = None,
                  bitrate: int | None = None, node_id: int = 1, tick_rate_hz: float = 2000.0,
@@ -510,6 +541,26 @@ class CanBackend(Backend):
             bus.shutdown()
 
 
+EMULATED_CAN_OPTIONS = (
+    replace(_INTERFACE, default="virtual"),
+    _CHANNEL,
+    replace(_BITRATE, default=DEFAULT_BITRATE),
+    *CAN_OPTIONS[3:],  # node id, watchdog, feedback timeout, max missed, torque limit
+    *SIM_OPTIONS,
+    BackendOption("latch", str, "the sample a feedback frame reports: end (of the commanded tick, as the "
+                  "simulator) or receive (when the command arrived, as a real driver)", default="end",
+                  choices=("end", "receive"), flag="--can-emulated-latch"),
+    BackendOption("emulate_timing", bool, "emulate the frames' time on the bus at the bit rate", default=True,
+                  flag="--can-emulated-timing"),
+    BackendOption("processing_delay_s", float, "the emulated firmware's time to answer a command, s",
+                  default=20e-6, flag="--can-emulated-processing-delay-s", metavar="S"),
+    BackendOption("device_tau_max_Nm", float, "the emulated driver's own torque limit, N·m (link side)",
+                  default=8.0, flag="--can-emulated-tau-max-Nm", metavar="NM"),
+)
+"""The emulated CAN backend's command-line options: the CAN ones, the simulator's and the
+emulated device's."""
+
+
 class EmulatedCanBackend(CanBackend):
     """A :class:`CanBackend` talking to an emulated SEA (:attr:`device`) on a private
     python-can ``virtual`` channel: the full protocol and bus timing, the simulator behind.
@@ -520,12 +571,13 @@ class EmulatedCanBackend(CanBackend):
     ``interface``/``channel`` may name another bus (e.g. ``socketcan``/``vcan0``) to run the
     device there instead of a private virtual channel.
 
-    :attr:`device` holds the simulator controls (``set_environment``, ``inject``, ...); the
-    feedback carries the simulator's true signals (``q_true_rad``, ``tau_s_true_Nm``, ...)
-    and ``t_s`` is the simulated time.
+    :attr:`device` holds the simulator controls (``set_environment``, ``inject``, ...;
+    :meth:`simulator` returns it); the feedback carries the simulator's true signals
+    (``q_true_rad``, ``tau_s_true_Nm``, ...) and ``t_s`` is the simulated time.
     """
 
     name = "can-emulated"
+    options = EMULATED_CAN_OPTIONS
     STALL_WAIT_MAX_S = 0.020
     """Longest a read waits for the emulated device across stalls of the machine, s (the
     fault threshold's 40 ticks at 2 kHz; well inside the device's 50 ms watchdog)."""
@@ -551,6 +603,10 @@ class EmulatedCanBackend(CanBackend):
         self._resets_seen = 0
         super().__init__(interface=interface, channel=self.device.channel, bitrate=bitrate, node_id=node_id,
                          tick_rate_hz=tick_rate_hz, sensors=sensors, **kwargs, **bus_kwargs)
+
+    def simulator(self) -> EmulatedSeaDevice:
+        """The emulated device: the simulator's controls, thread-safe."""
+        return self.device
 
     def _arrived(self, msg: can.Message, deadline_ns: int) -> bool:
         """Honour the emulated device's arrival stamp (virtual bus with timing emulation):

@@ -31,10 +31,11 @@ driver's firmware with a fixed processing time would meet it, even when this thr
 ``vcan0``, whose kernel stamps frames itself) the device sleeps until the arrival time
 before sending (the sleep may overshoot by the OS timer latency, never undershoot).
 
-The simulator controls of :class:`SimBackend` (``make_plant``, ``set_plant``, ``set_weight``,
-``set_environment``, ``set_human_hold``, ``inject``, ``clear_disturbances``,
-``reset_state``, ``describe``, ``plant_params``) are available here, thread-safe, so the
-control loop can drive the emulated actuator as it drives the simulator.  Test hooks:
+The simulator controls of :class:`SimBackend` (:class:`~hardware.base.SimulatorControls`:
+``make_plant``, ``set_plant``, ``set_weight``, ``set_environment``, ``set_human_hold``,
+``inject``, ``clear_disturbances``, ``reset_state``, ``describe``, ``plant_params``) are
+available here, thread-safe, so the control loop can drive the emulated actuator as it drives
+the simulator (``EmulatedCanBackend.simulator()`` returns the device).  Test hooks:
 :meth:`drop_feedback`, :meth:`set_estop`.
 """
 
@@ -50,8 +51,8 @@ import can
 
 from control_core.disturbances import Disturbance
 from control_core.params import PlantParams, SensorParams
-from control_core.plant import Environment
-from hardware.base import Feedback
+from control_core.plant import Environment, Plant
+from hardware.base import Feedback, SimulatorControls
 from hardware.can_protocol import (
     PROTOCOL_VERSION,
     DeviceState,
@@ -71,7 +72,7 @@ from hardware.can_protocol import (
 )
 from hardware.sim import SimBackend
 
-__all__ = ["DeviceStats", "EmulatedSeaDevice", "TrueSample"]
+__all__ = ["DeviceStats", "EmulatedSeaDevice", "TrueSample", "run_device_process"]
 
 
 @dataclass(slots=True)
@@ -117,8 +118,10 @@ class DeviceStats:
     """The longest such lag, s."""
 
 
-class EmulatedSeaDevice:
+class EmulatedSeaDevice(SimulatorControls):
     """The device side of the SEA CAN protocol around a :class:`SimBackend`.
+
+    It stands in for hardware: presets do not reset it unless asked (``resets_presets``).
 
     Keyword-only parameters: ``interface``/``channel`` and ``**bus_kwargs`` for ``can.Bus``
     (default: a fresh private ``virtual`` channel, see :attr:`channel`); ``bitrate`` bit/s
@@ -131,6 +134,8 @@ class EmulatedSeaDevice:
     Raises:
         ValueError: a bad parameter.
     """
+
+    resets_presets = False
 
     def __init__(self, *, interface: str = "virtual", channel: str | int | None = None,
                  bitrate: int = 1_000_000, node_id: int = 1, tick_rate_hz: float = 2000.0,
@@ -296,7 +301,7 @@ class EmulatedSeaDevice:
         return self.sim.plant_params
 
     @property
-    def plant(self):  # -> control_core.plant.Plant
+    def plant(self) -> Plant:
         return self.sim.plant
 
     @property
@@ -304,7 +309,7 @@ class EmulatedSeaDevice:
         """Simulated time, s."""
         return self.sim.t_s
 
-    def make_plant(self, params: PlantParams) -> Any:
+    def make_plant(self, params: PlantParams) -> Plant:
         """See :meth:`SimBackend.make_plant` (builds, does not install; no lock needed)."""
         return self.sim.make_plant(params)
 
@@ -555,41 +560,40 @@ def _sleep_until(t_s: float) -> None:
         time.sleep(dt)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The emulated SEA as a process of its own, on a bus between processes:
+def run_device_process(*, channel: str, interface: str = "sealab-tcp", listen: bool = False,
+                       bitrate: int = 1_000_000, tick_rate_hz: float = 2000.0, status_interval_s: float = 0.005,
+                       rt_priority: int = 70, cpu: int | None = 0) -> int:
+    """Run the emulated SEA as a process of its own, on a bus between processes, until
+    SIGTERM/SIGINT (``sealab emulated-device``; the command line parses the arguments)::
 
-        python -m hardware.emulated_device --interface sealab-tcp --channel 127.0.0.1:29536 --listen
+        sealab emulated-device --interface sealab-tcp --channel 127.0.0.1:29536 --listen
 
-    It prints one JSON line every ``--status-interval`` s — ``{"t_s": monotonic s, "state",
-    "fault", "tau_Nm": applied torque}`` — and stops on SIGTERM/SIGINT.  Killing the host's
-    control process leaves this one running: its watchdog then zeroes the torque.
+    It prints one JSON line every ``status_interval_s`` s — ``{"t_s": monotonic s, "state",
+    "fault", "tau_Nm": applied torque}`` — on stdout.  Like a driver's firmware it asks for
+    SCHED_FIFO ``rt_priority`` on ``cpu`` (None: any CPU; a warning on stderr when refused).
+    Killing the host's control process leaves this one running: its watchdog then zeroes the
+    torque.  Returns the exit status (0).
+
+    Raises:
+        ValueError: a bad parameter (see :class:`EmulatedSeaDevice`).
+        can.CanError: the bus cannot be opened.
     """
-    import argparse
     import json
+    import os
     import signal
     import sys
 
-    p = argparse.ArgumentParser(prog="python -m hardware.emulated_device", description=main.__doc__)
-    p.add_argument("--interface", default="sealab-tcp")
-    p.add_argument("--channel", required=True)
-    p.add_argument("--listen", action="store_true", help="accept the host's connection (sealab-tcp)")
-    p.add_argument("--bitrate", type=int, default=1_000_000)
-    p.add_argument("--tick-rate", type=float, default=2000.0)
-    p.add_argument("--status-interval", type=float, default=0.005, help="s between status lines")
-    p.add_argument("--rt-priority", type=int, default=70,
-                   help="SCHED_FIFO priority where permitted (firmware is real-time)")
-    p.add_argument("--cpu", type=int, default=0, help="CPU to run on (the control loop takes the last one)")
-    args = p.parse_args(argv)
-    import os
-
+    if not status_interval_s > 0:
+        raise ValueError(f"status_interval_s must be > 0, got {status_interval_s!r}")
+    extra = {"listen": True} if listen else {}
+    dev = EmulatedSeaDevice(interface=interface, channel=channel, bitrate=bitrate, tick_rate_hz=tick_rate_hz,
+                            **extra)
     try:  # like a driver's firmware: real-time, and off the control loop's CPU
-        os.sched_setaffinity(0, {args.cpu})
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
     except (OSError, AttributeError, ValueError) as exc:
         print(f"emulated device: warning: no real-time scheduling ({exc})", file=sys.stderr)
-    extra = {"listen": True} if args.listen else {}
-    dev = EmulatedSeaDevice(interface=args.interface, channel=args.channel, bitrate=args.bitrate,
-                            tick_rate_hz=args.tick_rate, **extra)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -598,13 +602,9 @@ def main(argv: list[str] | None = None) -> int:
         while not stop.is_set():
             print(json.dumps({"t_s": time.monotonic(), "state": dev.state.name, "fault": dev.fault_code.name,
                               "tau_Nm": dev.applied_torque_Nm}), flush=True)
-            stop.wait(args.status_interval)
+            stop.wait(status_interval_s)
     except BrokenPipeError:
         pass
     finally:
         dev.stop()
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

@@ -6,7 +6,8 @@ held over it), so the simulated physics does not depend on how punctual the loop
 tick is late on the wall clock only.  After a safe stop the plant keeps moving with zero
 torque (a weight falls), as a real actuator would.
 
-Simulator-only controls (the loop calls them between ticks): :meth:`set_plant`,
+Simulator-only controls (:class:`~hardware.base.SimulatorControls`, which
+:meth:`SimBackend.simulator` returns; the loop calls them between ticks): :meth:`set_plant`,
 :meth:`set_environment`, :meth:`inject` / :meth:`clear_disturbances`, :meth:`set_human_hold`,
 :meth:`reset_state`.  Injected disturbances are given in *backend time*; ``inject`` takes
 times relative to now.
@@ -23,12 +24,20 @@ from control_core.params import PlantParams, SensorParams
 from control_core.plant import Environment, FreeMotion, Human, Plant
 from control_core.scenario import environment_from_dict
 from control_core.sensors import quantize
-from hardware.base import Backend, Feedback
+from hardware.base import Backend, BackendOption, Feedback, SimulatorControls, json_object
 
-__all__ = ["SimBackend"]
+__all__ = ["SIM_OPTIONS", "SimBackend"]
+
+SIM_OPTIONS = (
+    BackendOption("q0_rad", float, "initial link angle, rad", default=0.0, flag="--sim-q0-rad", metavar="RAD"),
+    BackendOption("environment", json_object,
+                  'environment at start, JSON: {"type": "wall", "q_wall_rad": 0.1}, {"type": "human", ...} '
+                  "(default: free motion)", flag="--sim-environment", metavar="JSON"),
+)
+"""The simulator's command-line options (the emulated CAN backend takes them too)."""
 
 
-class SimBackend(Backend):
+class SimBackend(Backend, SimulatorControls):
     """Simulated SEA.
 
     Parameters: ``plant`` (true plant), ``sensors`` (encoder resolutions), ``tick_rate_hz``,
@@ -36,6 +45,7 @@ class SimBackend(Backend):
     """
 
     name = "sim"
+    options = SIM_OPTIONS
 
     def __init__(self, *, plant: PlantParams | None = None, sensors: SensorParams | None = None,
                  tick_rate_hz: float = 2000.0, environment: dict | Environment | None = None,
@@ -44,10 +54,10 @@ class SimBackend(Backend):
         if not (math.isfinite(tick_rate_hz) and tick_rate_hz > 0):
             raise ValueError(f"tick_rate_hz must be > 0, got {tick_rate_hz!r}")
         self.dt_s = 1.0 / tick_rate_hz
-        self.plant_params = plant or PlantParams()
+        self._plant_params = plant or PlantParams()
         self.sensors = sensors or SensorParams()
         env = environment if isinstance(environment, Environment) else environment_from_dict(environment)
-        self.plant = Plant(self.plant_params, self.dt_s, env, q0_rad=q0_rad)
+        self.plant = Plant(self._plant_params, self.dt_s, env, q0_rad=q0_rad)
         self.disturbances = DisturbanceSet()
         self._tau = 0.0
         self._ticks = 0
@@ -70,7 +80,7 @@ class SimBackend(Backend):
             p.step(self._tau, self.tau_dis_Nm)
             self._ticks += 1
         s = self.sensors
-        pp = self.plant_params
+        pp = self._plant_params
         return Feedback(
             t_s=p.t_s,
             q_rad=quantize(p.q, s.link_resolution_rad),
@@ -92,6 +102,15 @@ class SimBackend(Backend):
         self._tau = 0.0
 
     # -- simulator controls -------------------------------------------------------------
+    def simulator(self) -> SimBackend:
+        """This backend: it is its own simulator."""
+        return self
+
+    @property
+    def plant_params(self) -> PlantParams:
+        """The true plant's parameters."""
+        return self._plant_params
+
     @property
     def applied_torque_Nm(self) -> float:
         """The motor torque the simulated driver applies now (0 after a safe stop), N·m."""
@@ -114,7 +133,7 @@ class SimBackend(Backend):
         new.q, new.qd, new.th, new.thd = old.state
         new.t_s = old.t_s
         new.environment = old.environment
-        self.plant_params = new.params
+        self._plant_params = new.params
         self.plant = new
 
     def set_weight(self, weight_kg: float) -> None:

@@ -10,7 +10,8 @@ TCP connection on the loopback address:
 
 It is registered as a python-can plugin (entry point ``can.interface`` → ``sealab-tcp`` in
 ``pyproject.toml``), so ``sealab serve --backend can --can-interface sealab-tcp --can-channel
-127.0.0.1:29536`` uses it like any other interface.  Point to point: the listening side
+127.0.0.1:29536`` uses it like any other interface (``sealab emulated-device --channel
+127.0.0.1:29536 --listen`` is the device at its other end).  Point to point: the listening side
 accepts one peer at a time (a new peer replaces a dropped one); frames sent while no peer is
 connected are lost, as on a bus with no other node.  Only loopback addresses are accepted.
 

@@ -8,7 +8,7 @@
 - :class:`PeriodicWaiter` waits for the next deadline (sleep, then spin the last stretch)
   and reports the wake-up lateness.
 
-Run ``python -m server.rt`` to measure the waiter on this machine.
+``sealab bench waiter`` measures the waiter on this machine (``server/bench/waiter.py``).
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ import sys
 import time
 from typing import NamedTuple
 
-import numpy as np
-
 __all__ = [
     "LoopGc",
     "PeriodicWaiter",
@@ -34,7 +32,6 @@ __all__ = [
     "default_loop_cpu",
     "keep_off_cpus",
     "limit_cpu_latency",
-    "measure_waiter",
 ]
 
 _MCL_CURRENT = 1
@@ -313,58 +310,3 @@ class PeriodicWaiter:
             self.missed_count += 1
         self.skipped_count += skipped
         return Tick(deadline, now, lateness, missed, skipped)
-
-
-def measure_waiter(
-    duration_s: float = 10.0,
-    period_ns: int = 500_000,
-    *,
-    spin_ns: int = DEFAULT_SPIN_NS,
-    priority: int | None = None,
-    cpu: int | None = None,
-) -> dict[str, float]:
-    """Run a :class:`PeriodicWaiter` for ``duration_s`` s and return its lateness statistics.
-
-    Returns a dict with ``p50_us``, ``p99_us``, ``p999_us``, ``max_us`` (wake-up lateness,
-    µs), ``ticks``, ``missed``, ``skipped`` and ``warnings`` (count from
-    :func:`configure_realtime`, only called when ``priority`` or ``cpu`` is given).
-    """
-    warnings: list[str] = []
-    if priority is not None or cpu is not None:
-        warnings = configure_realtime(priority, cpu)
-        for w in warnings:
-            print("warning:", w)
-    n = int(duration_s * 1e9 / period_ns)
-    late = np.empty(n, dtype=np.int64)
-    waiter = PeriodicWaiter(period_ns, spin_ns=spin_ns)
-    with LoopGc():
-        waiter.start()
-        for i in range(n):
-            late[i] = waiter.wait().lateness_ns
-    us = late / 1e3
-    return {
-        "p50_us": float(np.percentile(us, 50)),
-        "p99_us": float(np.percentile(us, 99)),
-        "p999_us": float(np.percentile(us, 99.9)),
-        "max_us": float(us.max()),
-        "ticks": float(n),
-        "missed": float(waiter.missed_count),
-        "skipped": float(waiter.skipped_count),
-        "warnings": float(len(warnings)),
-    }
-
-
-if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser(description="measure PeriodicWaiter lateness")
-    ap.add_argument("--duration", type=float, default=10.0, help="s")
-    ap.add_argument("--period-us", type=int, default=500)
-    ap.add_argument("--spin-us", type=int, default=DEFAULT_SPIN_NS // 1000)
-    ap.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority")
-    ap.add_argument("--cpu", type=int, default=None)
-    a = ap.parse_args()
-    stats = measure_waiter(
-        a.duration, a.period_us * 1000, spin_ns=a.spin_us * 1000, priority=a.priority, cpu=a.cpu
-    )
-    print("  ".join(f"{k}={v:.2f}" for k, v in stats.items()))

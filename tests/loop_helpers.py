@@ -20,13 +20,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from hardware import Backend
 from server.ipc.client import LoopClient
+from server.ipc.shm import StateSegment
+from server.loop.control import ControlLoop
 from server.testing.waiting import wait_until
 
 from .leakcheck_plugin import log_dir, test_segment_name
 
-__all__ = ["control_process", "output_tail", "popen_logged", "segment_exists", "stop_process",
-           "test_segment_name"]
+__all__ = ["control_process", "loop_over", "output_tail", "popen_logged", "run", "segment_exists", "send",
+           "stop_process", "test_segment_name"]
 
 
 def popen_logged(cmd: list[str], label: str, **kwargs: Any) -> subprocess.Popen:
@@ -92,7 +95,7 @@ def control_process(*extra: str, backend: str = "sim",
     On exit the process is stopped by SIGTERM (SIGKILL after 10 s, reported); a test may
     have killed it itself.  Start-up failures carry the process's output."""
     name = test_segment_name("loop")
-    proc = popen_logged([sys.executable, "-m", "server.loop.control", "--shm", name, "--backend", backend,
+    proc = popen_logged([sys.executable, "-m", "server.cli", "control", "--shm", name, "--backend", backend,
                          *extra], f"control-{name}")
     client: LoopClient | None = None
     try:
@@ -115,3 +118,29 @@ def control_process(*extra: str, backend: str = "sim",
                 proc.wait()
                 raise AssertionError(f"the control process did not stop on SIGTERM within 10 s: "
                                      f"{output_tail(proc)}") from None
+
+
+@contextlib.contextmanager
+def loop_over(backend: Backend, **kwargs: Any) -> Iterator[ControlLoop]:
+    """A ControlLoop over ``backend`` (opened here) on a fresh segment; both closed after."""
+    seg = StateSegment.create(test_segment_name("unit"))
+    try:
+        backend.open()
+        yield ControlLoop(backend, seg, **kwargs)
+    finally:
+        try:
+            backend.close()
+        finally:
+            seg.close(unlink=True)
+
+
+def send(lp: ControlLoop, payload: dict[str, Any]) -> tuple[int, str]:
+    """Send a command through the real command block, run one tick, return the ack."""
+    v = lp.seg.send_command(payload)
+    lp.tick()
+    return lp.seg.wait_applied(v, timeout_s=5.0)
+
+
+def run(lp: ControlLoop, n: int) -> None:
+    for _ in range(n):
+        lp.tick()

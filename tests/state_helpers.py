@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from control_core.params import PlantParams
+from control_core.approach import ApproachSettings
+from control_core.params import PlantParams, flatten
 from server.testing.waiting import wait_until
 
 DEFAULT_WEIGHT_KG = PlantParams().weight_kg
@@ -52,6 +53,10 @@ def free_simulator(client: Any) -> None:
     ok(client.put("/api/sim/weight", json={"weight_kg": DEFAULT_WEIGHT_KG}), "default weight")
 
 
+#: ApproachSettings as the loop starts with them (control_core/approach.py)
+APPROACH_DEFAULTS: dict[str, Any] = flatten(ApproachSettings())
+
+
 def clean_status(client: Any, *, q0_rad: float = 0.0, sim: bool = True,
                  params: dict[str, Any] | None = None,
                  references: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
@@ -70,6 +75,9 @@ def clean_status(client: Any, *, q0_rad: float = 0.0, sim: bool = True,
     ok(client.post("/api/fault/clear"), "clear fault")
     ok(client.put("/api/mode", json={"mode": "idle"}), "mode idle")
     ok(client.post("/api/enable"), "enable")
+    approach = client.get("/api/approach")
+    if approach.status_code == 200 and approach.json()["settings"] != APPROACH_DEFAULTS:
+        ok(client.patch("/api/approach", json={"set": APPROACH_DEFAULTS}), "approach settings back to their defaults")
     if sim:
         ok(client.post("/api/sim/reset", json={"q0_rad": q0_rad}), "sim reset")
     if params:
@@ -81,7 +89,7 @@ def clean_status(client: Any, *, q0_rad: float = 0.0, sim: bool = True,
     def is_clean() -> dict[str, Any] | None:
         st = client.get("/api/status").json()
         if not (st["alive"] and st["fault"]["bits"] == 0 and st["mode"] == "idle" and st["enabled"]
-                and st["preset"] is None):
+                and st["preset"] is None and st["approach"]["phase"] == "idle"):
             return None
         if params:
             values = client.get("/api/params").json()["values"]
@@ -116,7 +124,7 @@ class ApiRig:
     """A real control process, the app around it (in-process) and what it started with."""
 
     tc: Any  #: fastapi.testclient.TestClient
-    hub: Any  #: server.api.app.Hub
+    hub: Any  #: server.api.hub.Hub
     app: Any  #: fastapi.FastAPI
     proc: Any  #: the control process (subprocess.Popen)
     recordings_dir: Path  #: the app's recordings folder (inside the test's tmp folder)
@@ -131,7 +139,8 @@ def api_rig(recordings_dir: Path) -> Iterator[ApiRig]:
     on exit wait for a running experiment, stop a running recording, stop everything."""
     from fastapi.testclient import TestClient
 
-    from server.api.app import Hub, create_app
+    from server.api.app import create_app
+    from server.api.hub import Hub
 
     from .loop_helpers import control_process
 

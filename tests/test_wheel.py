@@ -4,15 +4,16 @@ it, and run from another folder.
 The module builds the wheel once (``pip wheel`` of a copy of the checkout's files, so the
 build writes nothing into the checkout: no ``build/``, ``*.egg-info``, ``web/node_modules``
 or ``server/_panel``; uPlot comes from the npm registry at build time), creates a venv with
-the base interpreter and installs the wheel into it with its dependencies from the package
-index (pip's cache makes that quick after the first time).  Every command then runs the
+the base interpreter and installs the wheel into it (its dependencies are those the test
+run's venv installed from the package index, seen through a ``.pth`` file; ``pip check``
+proves the wheel's requirements are met).  Every command then runs the
 installed ``sealab`` with the current folder in the test's tmp folder and PYTHONPATH unset,
 so nothing of the checkout can be imported.  A second build goes the other way a wheel is
 made, ``python -m build`` (the sdist, then the wheel from the sdist), and must give the same
 files.
 
 Needs npm and network access to the npm registry and the package index (or their caches):
-about 45 s with warm caches.  Skipped without npm, git (to list the checkout's files) or
+about 15 s with a warm npm cache.  Skipped without npm, git (to list the checkout's files) or
 /usr/bin/chromium.
 """
 
@@ -25,6 +26,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import sysconfig
 import tarfile
 import time
 import uuid
@@ -153,9 +155,21 @@ def installed(tmp_path_factory) -> Installed:
     base = getattr(sys, "_base_executable", None) or sys.executable
     subprocess.run([base, "-m", "venv", str(venv)], check=True, timeout=120, cwd=tmp)
     env = _clean_env(venv)
-    p = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(wheels[0])],
+    vpy = str(venv / "bin" / "python")
+    # the dependencies: those the test run's own venv installed from the package index, seen
+    # through a .pth line after the fresh venv's site-packages (installing them again costs
+    # 30 s); the wheel itself goes in with --no-deps, and `pip check` then proves that what it
+    # declares is satisfied.  The .pth adds a folder only: the editable install of the
+    # checkout in that folder (its own .pth) is not processed, so it cannot shadow the wheel.
+    fresh_site = subprocess.run([vpy, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                                capture_output=True, text=True, check=True, cwd=tmp, env=env).stdout.strip()
+    deps_site = sysconfig.get_path("purelib")
+    Path(fresh_site, "_sealab_test_dependencies.pth").write_text(deps_site + "\n")
+    p = subprocess.run([vpy, "-m", "pip", "install", "-q", "--no-deps", str(wheels[0])],
                        capture_output=True, text=True, timeout=INSTALL_TIMEOUT_S, cwd=tmp, env=env)
     assert p.returncode == 0, f"pip install of the wheel failed:\n{p.stdout[-4000:]}\n{p.stderr[-4000:]}"
+    p = subprocess.run([vpy, "-m", "pip", "check"], capture_output=True, text=True, timeout=120, cwd=tmp, env=env)
+    assert p.returncode == 0, f"the wheel's dependencies are not satisfied:\n{p.stdout[-4000:]}\n{p.stderr[-4000:]}"
     timings["venv_install_s"] = time.monotonic() - t0
 
     run_dir = tmp / "elsewhere"

@@ -14,7 +14,34 @@ import numpy as np
 from control_core.metrics import compute_metrics
 from control_core.scenario import Scenario
 
-__all__ = ["signals_from_records", "metrics_from_records"]
+__all__ = ["RECORD_SIGNALS", "metrics_from_records", "records_from_signals", "signals_from_records"]
+
+RECORD_SIGNALS: tuple[tuple[str, str], ...] = (
+    # (record field, SimResult.signals name): the one table, read both ways
+    ("q_rad", "q_rad"),
+    ("q_dot_rad_s", "q_dot_rad_s"),
+    ("theta_rad", "theta_rad"),
+    ("theta_dot_rad_s", "theta_dot_true_rad_s"),
+    ("q_true_rad", "q_true_rad"),
+    ("theta_true_rad", "theta_true_rad"),
+    ("q_des_rad", "q_des_rad"),
+    ("tau_s_des_Nm", "tau_s_des_Nm"),
+    ("tau_m_Nm", "tau_cmd_Nm"),
+    ("tau_m_applied_Nm", "tau_m_Nm"),
+    ("tau_dis_Nm", "tau_dis_Nm"),
+    ("tau_s_true_Nm", "tau_s_true_Nm"),
+    ("tau_env_Nm", "tau_env_Nm"),
+    ("d2_hat_rad_s2", "d2_hat"),
+    ("d2_dot_hat_rad_s3", "d2_dot_hat"),
+    ("d2_ddot_hat_rad_s4", "d2_ddot_hat"),
+    ("d4_hat_rad_s2", "d4_hat"),
+    ("d_force_hat_rad_s2", "d_force_hat"),
+    ("sigma", "sigma"),
+)
+"""Record field (``server/protocol/layout.py``) ↔ signal name of ``SimResult.signals`` and
+of the plots.  The tick's motor torque *command* is ``tau_m_Nm`` in the record and
+``tau_cmd_Nm`` as a signal; the torque *applied* (after the limit) is ``tau_m_applied_Nm``
+in the record and ``tau_m_Nm`` as a signal, as in the simulator."""
 
 
 def _true_or_measured(records: np.ndarray, true: str, measured: str) -> tuple[np.ndarray, bool]:
@@ -30,23 +57,21 @@ def signals_from_records(records: np.ndarray, mode: str, *, t0_s: float | None =
     ``"truth"`` says which."""
     t = np.asarray(records["t_s"], dtype=float)
     t0 = float(t[0]) if t0_s is None and t.size else float(t0_s or 0.0)
-    q, q_true = _true_or_measured(records, "q_true_rad", "q_rad")
-    tau_s, tau_true = _true_or_measured(records, "tau_s_true_Nm", "tau_s_Nm")
-    ref = records["q_des_rad"] if mode == "position" else records["tau_s_des_Nm"]
-    return {
-        "t_s": t - t0,
-        "ref": np.asarray(ref, dtype=float),
-        "q_true_rad": q,
-        "theta_true_rad": np.asarray(records["theta_true_rad"], dtype=float),
-        "tau_s_true_Nm": tau_s,
-        "tau_m_Nm": np.asarray(records["tau_m_applied_Nm"], dtype=float),
-        "tau_cmd_Nm": np.asarray(records["tau_m_Nm"], dtype=float),
-        "tau_dis_Nm": np.asarray(records["tau_dis_Nm"], dtype=float),
-        "d2_hat": np.asarray(records["d2_hat_rad_s2"], dtype=float),
-        "d4_hat": np.asarray(records["d4_hat_rad_s2"], dtype=float),
-        "d_force_hat": np.asarray(records["d_force_hat_rad_s2"], dtype=float),
-        "truth": q_true if mode == "position" else tau_true,
-    }
+    out: dict[str, Any] = {sig: np.asarray(records[field], dtype=float) for field, sig in RECORD_SIGNALS}
+    out["q_true_rad"], q_true = _true_or_measured(records, "q_true_rad", "q_rad")
+    out["tau_s_true_Nm"], tau_true = _true_or_measured(records, "tau_s_true_Nm", "tau_s_Nm")
+    out["t_s"] = t - t0
+    out["ref"] = out["q_des_rad"] if mode == "position" else out["tau_s_des_Nm"]
+    out["truth"] = q_true if mode == "position" else tau_true
+    return out
+
+
+def records_from_signals(records: np.ndarray, signals: dict[str, Any]) -> None:
+    """Fill ``records`` (a structured array of the record layout) from signals named as in
+    :data:`RECORD_SIGNALS`, in place; fields whose signal is missing are left alone."""
+    for field, sig in RECORD_SIGNALS:
+        if sig in signals:
+            records[field] = signals[sig]
 
 
 def metrics_from_records(records: np.ndarray, scenario: Scenario, *, t0_s: float | None = None,

@@ -41,12 +41,11 @@ import numpy as np
 
 from control_core.disturbances import DisturbanceSet, disturbance_from_dict
 from control_core.metrics import METRIC_NAMES, STEP_METRIC_NAMES, compute_metrics
-from server.analysis.records import signals_from_records
+from server.analysis.records import records_from_signals, signals_from_records
 from server.protocol.layout import Mode, empty_records
 from server.recording.mcap_io import Recording, RecordingWriter, load_recording, summarize
 
 __all__ = [
-    "ESTIMATE_MAP",
     "TITLE_METRICS",
     "experiment_signals",
     "plot_report",
@@ -54,25 +53,6 @@ __all__ = [
     "report",
     "write_recording_from_sim",
 ]
-
-ESTIMATE_MAP: dict[str, str] = {
-    "d2_hat": "d2_hat_rad_s2",
-    "d2_dot_hat": "d2_dot_hat_rad_s3",
-    "d2_ddot_hat": "d2_ddot_hat_rad_s4",
-    "d4_hat": "d4_hat_rad_s2",
-    "d_force_hat": "d_force_hat_rad_s2",
-    "sigma": "sigma",
-    "tau_dis_Nm": "tau_dis_Nm",
-    "tau_env_Nm": "tau_env_Nm",
-    "q_rad": "q_rad",
-    "theta_rad": "theta_rad",
-    "q_des_rad": "q_des_rad",
-    "tau_s_des_Nm": "tau_s_des_Nm",
-    "tau_cmd_Nm": "tau_m_Nm",
-}
-"""Signal name → record field of the signals copied one to one, beyond those of
-:func:`server.analysis.records.signals_from_records` (which maps ref, response and torques)."""
-
 
 def _mode_of(config: Mapping[str, Any] | None, records: np.ndarray) -> str:
     if config and config.get("mode") in ("position", "force"):
@@ -141,9 +121,18 @@ def experiment_signals(rec: Recording, *, t0_s: float | None = None) -> dict[str
         warnings.append("config has no t0_s; the experiment starts at the first record")
     t = t_loop - t0_s
     duration = cfg.get("duration_s")
-    sel = t >= 0.0
-    if duration is not None:
-        sel &= t < float(duration)
+    ctrl_fs = (cfg.get("controller") or {}).get("tick_rate_hz")
+    if cfg.get("seq0") is not None and duration is not None and ctrl_fs:
+        # by tick number where the config has it: loop times differ by float rounding
+        # (t_s − t0_s of the tick after the last may fall a hair below the duration)
+        seq0 = int(cfg["seq0"])
+        n = int(round(float(duration) * float(ctrl_fs)))
+        seq = records["seq"].astype(np.int64)
+        sel = (seq >= seq0) & (seq < seq0 + n)
+    else:
+        sel = t >= 0.0
+        if duration is not None:
+            sel &= t < float(duration)
     if not sel.any():
         raise ValueError(f"no records with 0 <= t_s - t0_s < duration (t0_s = {t0_s})")
     r = records[sel]
@@ -172,8 +161,6 @@ def experiment_signals(rec: Recording, *, t0_s: float | None = None) -> dict[str
     else:
         saturated = np.isfinite(cmd) & (cmd != applied)
     signals["saturated"] = saturated
-    for name, fieldname in ESTIMATE_MAP.items():
-        signals.setdefault(name, r[fieldname])
     return {
         "signals": signals, "mode": mode, "t0_s": t0_s, "fs_hz": fs, "window_s": _window(cfg),
         "step": _step_info(cfg), "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
@@ -298,18 +285,7 @@ def records_from_sim(
     e = rec[n_idle:]
     e["t_s"] = (t0_s + idle_s) + s["t_s"]
     e["mode"] = Mode.POSITION if scn.mode == "position" else Mode.FORCE
-    for fieldname, sig in (
-        ("q_rad", "q_rad"), ("q_dot_rad_s", "q_dot_rad_s"), ("theta_rad", "theta_rad"),
-        ("theta_dot_rad_s", "theta_dot_true_rad_s"), ("q_true_rad", "q_true_rad"),
-        ("theta_true_rad", "theta_true_rad"), ("q_des_rad", "q_des_rad"),
-        ("tau_s_des_Nm", "tau_s_des_Nm"), ("tau_m_Nm", "tau_cmd_Nm"),
-        ("tau_m_applied_Nm", "tau_m_Nm"), ("tau_dis_Nm", "tau_dis_Nm"),
-        ("tau_s_true_Nm", "tau_s_true_Nm"), ("tau_env_Nm", "tau_env_Nm"),
-        ("d2_hat_rad_s2", "d2_hat"), ("d2_dot_hat_rad_s3", "d2_dot_hat"),
-        ("d2_ddot_hat_rad_s4", "d2_ddot_hat"), ("d4_hat_rad_s2", "d4_hat"),
-        ("d_force_hat_rad_s2", "d_force_hat"), ("sigma", "sigma"),
-    ):
-        e[fieldname] = s[sig]
+    records_from_signals(e, s)
     if scn.mode == "force":
         e["tau_s_des_Nm"] = s["ref"]
     else:

@@ -1,4 +1,5 @@
-"""Scripted experiments on the live loop: ``POST /api/experiments``.
+"""Scripted experiments on the live loop: the runner behind ``POST /api/experiments``
+(the routes are ``server/api/routes/experiments.py``, the body :class:`ExperimentSpec`).
 
 An experiment is a paper preset (optionally with settings) or a full configuration (mode,
 reference, gains, disturbance schedule, environment, duration).  The runner loads it onto
@@ -15,57 +16,12 @@ import math
 import threading
 import time
 import uuid
-from typing import Annotated, Any, Literal
+from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request
-from pydantic import BaseModel, ConfigDict, Field
+from control_core.scenario import Scenario
+from server.api.models import ExperimentSpec, FieldErrors
 
-from control_core.params import ControllerConfig, ParameterError, flatten, with_updates
-from control_core.scenario import PRESETS, Scenario, apply_settings
-
-__all__ = ["ExperimentRunner", "ExperimentSpec", "experiments_router"]
-
-
-class ExperimentSpec(BaseModel):
-    """A preset (``preset`` + ``settings``) or a full configuration."""
-
-    model_config = ConfigDict(extra="forbid")
-    preset: str | None = Field(None, description="a paper preset name (see GET /api/presets)")
-    settings: dict[str, float | int | bool | str] = Field(default_factory=dict,
-                                                          description="overrides, as `sealab sim --set`")
-    mode: Literal["position", "force"] | None = None
-    reference: dict[str, Any] | None = Field(None, description="reference JSON (docs/api.md)")
-    gains: dict[str, float | int | bool | str] = Field(default_factory=dict,
-                                                       description="ControllerConfig dotted names")
-    disturbances: list[dict[str, Any]] = Field(default_factory=list, max_length=32,
-                                               description="disturbance schedule (times from the start)")
-    environment: dict[str, Any] | None = None
-    duration_s: float | None = Field(None, gt=0, le=3600, allow_inf_nan=False, strict=True)
-    record: bool = Field(True, strict=True)
-    name: str | None = Field(None, max_length=200, description="recording name (default: preset or 'experiment')")
-    notes: str = Field("", max_length=10_000)
-    wait: bool = Field(True, strict=True, description="answer when done (else at once, poll GET /api/experiments/{id})")
-
-    def scenario(self) -> Scenario:
-        """The scenario to run; raises ParameterError/KeyError naming the problem."""
-        if self.preset is not None:
-            if self.mode or self.reference or self.gains or self.disturbances or self.environment:
-                raise ParameterError("give either a preset (with settings) or a full configuration, not both")
-            if self.preset not in PRESETS:
-                raise KeyError(f"unknown preset {self.preset!r}; known: {', '.join(PRESETS)}")
-            scn = apply_settings(PRESETS[self.preset], dict(self.settings))
-        else:
-            if self.mode is None or self.reference is None:
-                raise ParameterError("a configuration needs at least 'mode' and 'reference' (or give a 'preset')")
-            ctrl = with_updates(ControllerConfig(), dict(self.gains)) if self.gains else ControllerConfig()
-            scn = Scenario.from_dict({"name": self.name or "experiment", "mode": self.mode, "reference": self.reference,
-                                      "controller": flatten(ctrl), "disturbances": self.disturbances,
-                                      "environment": self.environment or {"type": "free"},
-                                      "duration_s": self.duration_s or 10.0})
-            scn = apply_settings(scn, dict(self.settings))
-        if self.duration_s is not None:
-            scn = apply_settings(scn, {"duration_s": self.duration_s})
-        return scn
+__all__ = ["ExperimentRunner"]
 
 
 class ExperimentRunner:
@@ -79,11 +35,11 @@ class ExperimentRunner:
         self._busy = threading.Lock()
 
     def submit(self, spec: ExperimentSpec) -> dict[str, Any]:
-        """Validate and start ``spec``; raises ParameterError/KeyError (bad), RuntimeError (a
+        """Validate and start ``spec``; raises :class:`FieldErrors` (bad), RuntimeError (a
         fault is latched, or another experiment is running)."""
         scn = spec.scenario()
         if spec.record is False and scn.duration_s > 30:
-            raise ParameterError("without a recording an experiment can last at most 30 s (the ring's length)")
+            raise FieldErrors([((), "without a recording an experiment can last at most 30 s (the ring's length)")])
         fault = int(self.hub.seg.fault)
         if fault:
             from server.protocol.commands import fault_names
@@ -104,13 +60,17 @@ class ExperimentRunner:
         from server.analysis.records import metrics_from_records
 
         try:
-            self.hub.command({"op": "preset", "scenario": scn.to_dict()}, timeout_s=5.0)
-            st = self.hub.loop_status()
+            self.hub.command({"op": "preset", "scenario": scn.to_dict(), "reset": spec.reset}, timeout_s=5.0)
+            st = self._wait_for_start(run)
             t0_s, seq0 = st["preset"]["t0_s"], st["preset"]["seq0"]
             run["state"] = "running"
             if spec.record:
+                # the backlog holds the approach too (marked by the records' phase); the
+                # metrics count from the experiment's own start (t0_s, seq0)
                 rec = self.recordings.start(spec.name or scn.name, spec.notes,
-                                            config={"t0_s": t0_s, "seq0": seq0, "scenario": scn.to_dict()},
+                                            config={"t0_s": t0_s, "seq0": seq0, "scenario": scn.to_dict(),
+                                                    "approach": st["preset"].get("approach"),
+                                                    "reset": st["preset"].get("reset")},
                                             backlog=True)
                 run["recording"] = rec["name"]
             seg = self.hub.seg
@@ -158,75 +118,41 @@ class ExperimentRunner:
             run["finished_at"] = time.time()
             self._busy.release()
 
+    #: longest an approach may take before the run fails, s (loop time is not needed: the
+    #: loop's own settle timeouts end an approach that cannot finish long before)
+    APPROACH_TIMEOUT_S = 120.0
+
+    def _wait_for_start(self, run: dict[str, Any]) -> dict[str, Any]:
+        """Wait until the loop started the experiment (its approach ended); returns the loop's
+        status then.  Raises RuntimeError if the approach failed, a fault latched, or the
+        preset was replaced or stopped meanwhile."""
+        from server.api.hub import approach_status
+
+        end = time.monotonic() + self.APPROACH_TIMEOUT_S
+        while True:
+            st = self.hub.loop_status()
+            preset = st.get("preset")
+            if preset and preset.get("t0_s") is not None:
+                if preset.get("approach") is not None:
+                    run["approach"] = approach_status(st, None) | {"phase": "run", "progress": 1.0}
+                return st
+            if st.get("fault"):
+                raise RuntimeError(f"fault during the approach: {', '.join(st.get('fault_names', []))}: "
+                                   f"{st.get('fault_reason', '')}")
+            if preset is None:
+                raise RuntimeError("the approach was stopped (mode idle, disable, or another command)")
+            ap = approach_status(st, self.hub.client.latest())
+            run["state"], run["approach"] = "approaching", ap
+            if ap["phase"] == "failed":
+                raise RuntimeError(f"the approach to the start failed: {ap['error']}")
+            if not self.hub.alive():
+                raise RuntimeError("the control process stopped during the approach")
+            if time.monotonic() > end:
+                raise RuntimeError(f"the approach did not end within {self.APPROACH_TIMEOUT_S:g} s")
+            time.sleep(0.05)
+
     def wait(self, run_id: str, timeout_s: float) -> dict[str, Any]:
         end = time.monotonic() + timeout_s
-        while self.runs[run_id]["state"] in ("starting", "running") and time.monotonic() < end:
+        while self.runs[run_id]["state"] in ("starting", "approaching", "running") and time.monotonic() < end:
             time.sleep(0.05)
         return self.runs[run_id]
-
-
-class RunOut(BaseModel):
-    """One experiment run."""
-
-    model_config = ConfigDict(extra="forbid")
-    id: str
-    state: Literal["starting", "running", "done", "failed"]
-    progress: float = Field(..., ge=0, le=1, description="fraction of the duration run")
-    preset: str | None
-    name: str
-    duration_s: float
-    mode: Literal["position", "force"]
-    metrics: dict[str, float | None] | None = Field(..., description="as `sealab sim --json` (when done)")
-    recording: str | None
-    error: str | None
-    started_at: float = Field(..., description="s since the epoch")
-    finished_at: float | None
-    samples: int | None = None
-    drops: int | None = None
-
-
-def get_runner(request: Request) -> ExperimentRunner:
-    return request.app.state.experiments
-
-
-RunDep = Annotated[ExperimentRunner, Depends(get_runner)]
-
-
-def _public(run: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in run.items() if k != "scenario"}
-
-
-def experiments_router() -> APIRouter:
-    from server.api.app import api_doc
-
-    r = APIRouter(prefix="/api/experiments", tags=["experiments"])
-
-    @r.post("", summary="run an experiment on the live loop (records it; returns its metrics)",
-            **api_doc(RunOut, mutating=True))
-    def post_experiment(spec: ExperimentSpec, runner: RunDep) -> dict[str, Any]:
-        try:
-            run = runner.submit(spec)
-        except (ParameterError, ValueError) as exc:
-            raise HTTPException(422, [{"loc": ["body"], "msg": str(exc.args[0] if exc.args else exc),
-                                       "type": "value_error"}]) from None
-        except KeyError as exc:
-            raise HTTPException(422, [{"loc": ["body", "preset"], "msg": str(exc.args[0]),
-                                       "type": "value_error"}]) from None
-        except RuntimeError as exc:
-            raise HTTPException(409, str(exc)) from None
-        if spec.wait:
-            run = runner.wait(run["id"], timeout_s=run["duration_s"] + 60)
-        return _public(run)
-
-    @r.get("", summary="all runs of this server, newest first", **api_doc(list[RunOut]))
-    def list_experiments(runner: RunDep) -> list[dict[str, Any]]:
-        return [_public(r) for r in sorted(runner.runs.values(), key=lambda r: r["id"], reverse=True)]
-
-    @r.get("/{run_id}", summary="one run: state, progress, metrics", **api_doc(RunOut, 404))
-    def get_experiment(run_id: str, runner: RunDep) -> dict[str, Any]:
-        run = runner.runs.get(run_id)
-        if run is None:
-            raise HTTPException(404, f"no experiment {run_id!r}")
-        return _public(run)
-
-    return r

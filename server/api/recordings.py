@@ -1,6 +1,7 @@
-"""Recordings: start/stop an MCAP recording of the live loop, list, download, delete, annotate.
+"""The recordings folder and the recorder process: start/stop an MCAP recording of the live
+loop, list, delete, annotate (the routes are ``server/api/routes/recordings.py``).
 
-The recorder runs as its own process (``python -m server.recording.recorder``, see
+The recorder runs as its own process (``python -m server.cli _recorder``, see
 ``server/recording/recorder.py``) so that it never competes with the web server for the GIL; commands
 the server applies and user annotations reach it as events.  Files live in one folder
 (``recordings/`` by default); names are sanitised and every path is checked to stay inside
@@ -11,15 +12,10 @@ from __future__ import annotations
 
 import re
 import threading
-import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict, Field
-
-__all__ = ["RecordingManager", "recordings_router", "sanitize_name", "NAME_RE"]
+__all__ = ["RecordingManager", "sanitize_name", "NAME_RE"]
 
 #: What a recording's file name may look like (after sanitising): no separators, no dots
 #: at the start, ``.mcap`` at the end.
@@ -169,124 +165,3 @@ def _num(v: Any) -> Any:
         return float(v) if "." in str(v) else int(v)
     except (TypeError, ValueError):
         return v
-
-
-class StartBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(..., min_length=1, max_length=200, description="recording name (sanitised into the file name)")
-    notes: str = Field("", max_length=10_000)
-
-
-class AnnotationBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    text: str = Field(..., min_length=1, max_length=10_000)
-
-
-class RecordingInfoOut(BaseModel):
-    """One file of ``GET /api/recordings``."""
-
-    model_config = ConfigDict(extra="forbid")
-    name: str
-    size_bytes: int
-    modified: float = Field(..., description="modification time, s since the epoch")
-    recording: bool = Field(..., description="being recorded now")
-    samples: int | None = None
-    drops: int | None = None
-    duration_s: float | None = None
-    notes: str | None = None
-    title: str | None = None
-    error: str | None = Field(None, description="why the file could not be read")
-
-
-class RecordingListOut(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    active: str | None = Field(..., description="the file being recorded, if any")
-    recordings: list[RecordingInfoOut]
-
-
-class RecordingOut(BaseModel):
-    """A recording started or stopped, with the recorder's figures."""
-
-    model_config = ConfigDict(extra="allow")
-    name: str
-    recording: bool
-    samples: int | None = None
-    drops: int | None = None
-
-
-class AnnotatedOut(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    ok: bool
-
-
-class DeletedOut(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    deleted: str
-
-
-def get_recordings(request: Request) -> RecordingManager:
-    return request.app.state.recordings
-
-
-RecDep = Annotated[RecordingManager, Depends(get_recordings)]
-
-
-def recordings_router() -> APIRouter:
-    from server.api.app import api_doc
-
-    r = APIRouter(prefix="/api/recordings", tags=["recordings"])
-
-    @r.get("", summary="list recordings (size, duration, samples, drops)", **api_doc(RecordingListOut))
-    def list_recordings(m: RecDep) -> dict[str, Any]:
-        return {"active": m.active_name, "recordings": m.list()}
-
-    @r.post("/start", summary="start recording every sample", **api_doc(RecordingOut, mutating=True))
-    def start(body: StartBody, m: RecDep) -> dict[str, Any]:
-        try:
-            return m.start(body.name, body.notes)
-        except ValueError as exc:
-            raise HTTPException(422, [{"loc": ["body", "name"], "msg": str(exc), "type": "value_error"}]) from None
-        except RuntimeError as exc:
-            raise HTTPException(409, str(exc)) from None
-
-    @r.post("/stop", summary="stop the running recording", **api_doc(RecordingOut, mutating=True))
-    def stop(m: RecDep) -> dict[str, Any]:
-        try:
-            return m.stop()
-        except RuntimeError as exc:
-            raise HTTPException(409, str(exc)) from None
-
-    @r.post("/annotate", summary="add a note to the running recording", **api_doc(AnnotatedOut, mutating=True))
-    def annotate(body: AnnotationBody, m: RecDep) -> dict[str, Any]:
-        if m.active is None:
-            raise HTTPException(409, "not recording")
-        m.log_event("annotation", {"text": body.text, "wall_time_s": time.time()})
-        return {"ok": True}
-
-    mcap_file = {"description": "the MCAP file",
-                 "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}
-
-    @r.get("/{filename}", summary="download a recording (streamed)", response_class=FileResponse,
-           **api_doc(None, 400, 404, ok=mcap_file))
-    def download(filename: str, m: RecDep) -> FileResponse:
-        try:
-            p = m.path_of(filename)
-        except ValueError as exc:
-            raise HTTPException(400, str(exc)) from None
-        if not p.is_file():
-            raise HTTPException(404, f"no recording {filename!r}")
-        return FileResponse(p, media_type="application/octet-stream", filename=p.name)
-
-    @r.delete("/{filename}", summary="delete a recording", **api_doc(DeletedOut, 400, 404, mutating=True))
-    def delete(filename: str, m: RecDep) -> dict[str, Any]:
-        try:
-            m.delete(filename)
-        except ValueError as exc:
-            raise HTTPException(400, str(exc)) from None
-        except FileNotFoundError:
-            raise HTTPException(404, f"no recording {filename!r}") from None
-        except RuntimeError as exc:
-            raise HTTPException(409, str(exc)) from None
-        return {"deleted": filename}
-
-    return r

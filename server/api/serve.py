@@ -2,6 +2,8 @@
 
     sealab serve [--backend sim] [--host 127.0.0.1] [--port 8000]
 
+The command line (``server/cli/serve.py``) parses the arguments and calls :func:`serve`.
+
 The control process runs in its own session: it keeps running (and keeps the actuator
 controlled) if the server dies; a restarted ``sealab serve`` on the same segment name
 reattaches to it.  Stopping the server normally (Ctrl-C, SIGTERM) also stops the control
@@ -14,16 +16,19 @@ segment of the control process it started if that process died without removing 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
-__all__ = ["register", "serve", "start_control_process"]
+from server.settings import DEFAULT_SHM_NAME, DEFAULT_TICK_RATE_HZ
+
+__all__ = ["control_process_command", "serve", "start_control_process"]
 
 
 def _is_loopback(host: str) -> bool:
@@ -43,24 +48,21 @@ def _free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def start_control_process(shm: str, backend: str, options: dict[str, Any], *, rate_hz: float = 2000.0,
-                          extra: list[str] | None = None) -> subprocess.Popen:
-    """Start ``sealab control`` in a new session (it outlives a killed server)."""
-    cmd = [sys.executable, "-m", "server.loop.control", "--shm", shm, "--backend", backend, "--rate", str(rate_hz)]
+def control_process_command(shm: str, backend: str, options: Mapping[str, Any] | None = None, *,
+                            rate_hz: float = DEFAULT_TICK_RATE_HZ, extra: Sequence[str] = ()) -> list[str]:
+    """The command line of ``sealab control`` on segment ``shm`` with ``backend`` and its
+    ``options`` (constructor keywords, JSON values), at ``rate_hz`` (Hz)."""
+    cmd = [sys.executable, "-m", "server.cli", "control", "--shm", shm, "--backend", backend, "--rate", str(rate_hz)]
     if options:
-        cmd += ["--backend-options", json.dumps(options)]
-    cmd += extra or []
-    return subprocess.Popen(cmd, start_new_session=True)
+        cmd += ["--backend-options", json.dumps(dict(options))]
+    return cmd + list(extra)
 
 
-def backend_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Backend constructor options from the command line."""
-    opts: dict[str, Any] = json.loads(args.backend_options) if args.backend_options else {}
-    for key, attr in (("interface", "can_interface"), ("channel", "can_channel"), ("bitrate", "bitrate")):
-        v = getattr(args, attr, None)
-        if v is not None:
-            opts[key] = v
-    return opts
+def start_control_process(shm: str, backend: str, options: Mapping[str, Any] | None = None, *,
+                          rate_hz: float = DEFAULT_TICK_RATE_HZ, extra: Sequence[str] = ()) -> subprocess.Popen:
+    """Start ``sealab control`` in a new session (it outlives a killed server)."""
+    return subprocess.Popen(control_process_command(shm, backend, options, rate_hz=rate_hz, extra=extra),
+                            start_new_session=True)
 
 
 def _server_class():
@@ -131,11 +133,35 @@ def _stop_recording(app: Any) -> None:
         print(f"sealab serve: warning: the recording did not stop cleanly: {exc}", file=sys.stderr, flush=True)
 
 
-def serve(args: argparse.Namespace) -> int:
+def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = None, host: str = "127.0.0.1",
+          port: int = 8000, shm: str = DEFAULT_SHM_NAME, rate_hz: float = DEFAULT_TICK_RATE_HZ,
+          viser: bool = True, viser_port: int | None = None, keep_loop: bool = False,
+          recordings: str | Path | None = None, token: str | None = None,
+          cors_origins: Sequence[str] = ()) -> int:
+    """Run ``sealab serve`` until SIGTERM/SIGINT; returns 0.
+
+    Starts the control process on segment ``shm`` (``backend`` with ``backend_options``:
+    constructor keywords, JSON values; at ``rate_hz``, Hz) unless a
+    live one runs there (then it reattaches and the backend arguments are unused), the 3D view
+    (``viser``, on ``viser_port``; default a free port), and the server on ``host``:``port``.
+    ``token`` (default ``SEALAB_TOKEN``) is required for every API call; one is generated
+    when ``host`` is not loopback and none is given.  ``recordings``: the recordings folder
+    (default :func:`server.settings.recordings_dir`).  ``keep_loop``: leave the control
+    process it started running on exit.
+
+    Raises (before anything starts): BackendInitError, or BackendOptionError naming the bad
+    option.
+    """
     import uvicorn
 
-    from server.api.app import Hub, create_app
+    from hardware import backend_class
+
+    backend_class(backend).from_options(backend_options, tick_rate_hz=rate_hz)  # built to check it, then dropped
+
+    from server.api.app import create_app
+    from server.api.hub import Hub
     from server.ipc.shm import SegmentNotFound, StateSegment
+    from server.settings import token as token_from_env
 
     # a SIGTERM during start-up must still stop what was started
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -144,41 +170,41 @@ def serve(args: argparse.Namespace) -> int:
     try:
         _remove_stale_segments()
         try:
-            existing = StateSegment.attach(args.shm)
+            existing = StateSegment.attach(shm)
             running = existing.is_alive(0.5)
             existing.close()
         except (SegmentNotFound, Exception):  # noqa: BLE001 - absent or unreadable: start our own
             running = False
         if running:
-            print(f"sealab serve: reattaching to the running control process on {args.shm!r}", file=sys.stderr)
+            print(f"sealab serve: reattaching to the running control process on {shm!r}", file=sys.stderr)
         else:
-            proc = start_control_process(args.shm, args.backend, backend_options(args), rate_hz=args.rate)
-        _keep_off_the_loop_cpu(args.shm, running)
-        hub = Hub(args.shm, backend=args.backend)
-        viser_port = None
-        if not args.no_viser:
+            proc = start_control_process(shm, backend, backend_options, rate_hz=rate_hz)
+        _keep_off_the_loop_cpu(shm, running)
+        hub = Hub(shm, backend=backend)
+        shown_viser_port = None
+        if viser:
             try:
                 from server.api.viser_view import ViserView
 
-                viser_port = args.viser_port or _free_port()
-                view = ViserView.for_hub(hub, port=viser_port)  # the wiring tests/test_viser.py runs
+                shown_viser_port = viser_port or _free_port()
+                view = ViserView.for_hub(hub, port=shown_viser_port)  # the wiring tests/server/api/test_viser.py runs
                 view.start()
-                viser_port = view.port  # viser binds the next port if the asked one is taken
+                shown_viser_port = view.port  # viser binds the next port if the asked one is taken
             except Exception as exc:  # noqa: BLE001 - the 3D view is optional
                 print(f"sealab serve: warning: 3D view unavailable: {exc}", file=sys.stderr)
-                view, viser_port = None, None
-        token = args.token or os.environ.get("SEALAB_TOKEN") or None
-        if not _is_loopback(args.host) and not token:
+                view, shown_viser_port = None, None
+        token = token or token_from_env()
+        if not _is_loopback(host) and not token:
             import secrets
 
             token = secrets.token_urlsafe(24)
-            print(f"sealab serve: binding {args.host} (not loopback): API token required; generated one: {token}",
+            print(f"sealab serve: binding {host} (not loopback): API token required; generated one: {token}",
                   file=sys.stderr)
-        app = create_app(hub, viser_port=viser_port, token=token, cors_origins=tuple(args.cors_origin or ()),
-                         recordings_dir=args.recordings)
-        url = f"http://{args.host}:{args.port}/" + (f"?token={token}" if token else "")
+        app = create_app(hub, viser_port=shown_viser_port, token=token, cors_origins=tuple(cors_origins),
+                         recordings_dir=recordings)
+        url = f"http://{host}:{port}/" + (f"?token={token}" if token else "")
         print(f"sealab serve: panel at {url}  (API docs at /docs)", file=sys.stderr, flush=True)
-        server = _server_class()(uvicorn.Config(app, host=args.host, port=args.port, log_level="warning"))
+        server = _server_class()(uvicorn.Config(app, host=host, port=port, log_level="warning"))
         server.run()
     finally:
         if app is not None:
@@ -187,7 +213,7 @@ def serve(args: argparse.Namespace) -> int:
             view.stop()
         if hub is not None:
             hub.close()
-        if proc is not None and not args.keep_loop:
+        if proc is not None and not keep_loop:
             proc.send_signal(signal.SIGTERM)
             try:
                 proc.wait(timeout=10)
@@ -197,30 +223,5 @@ def serve(args: argparse.Namespace) -> int:
         if proc is not None and proc.poll() is not None:
             # it died (crash, kill -9) before it could remove its segment: we reaped it, so
             # its pid is known dead and the heartbeat need not age
-            _remove_stale_segments(name=args.shm, stale_after_s=0.0)
+            _remove_stale_segments(name=shm, stale_after_s=0.0)
     return 0
-
-
-def add_serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="sim", help="sim (default), can, can-emulated")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--shm", default=os.environ.get("SEALAB_SHM", "sealab"), help="shared-memory segment name")
-    p.add_argument("--rate", type=float, default=2000.0, help="control tick rate, Hz")
-    p.add_argument("--backend-options", default="", help="JSON object of backend options")
-    p.add_argument("--can-interface", default=None, help="python-can interface (socketcan, pcan, kvaser, ...)")
-    p.add_argument("--can-channel", default=None, help="python-can channel (e.g. can0)")
-    p.add_argument("--bitrate", type=int, default=None, help="CAN bitrate, bit/s")
-    p.add_argument("--viser-port", type=int, default=None, help="internal port of the 3D view (default: free port)")
-    p.add_argument("--no-viser", action="store_true", help="no 3D view")
-    p.add_argument("--keep-loop", action="store_true", help="leave the control process running on exit")
-    p.add_argument("--recordings", default=os.environ.get("SEALAB_RECORDINGS") or None,
-                   help="folder of the recordings (default: recordings/ of the checkout)")
-    p.add_argument("--token", default=None, help="API token (env SEALAB_TOKEN); required when not on loopback")
-    p.add_argument("--cors-origin", action="append", help="allow this browser origin (repeatable; default none)")
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("serve", help="start the dashboard (control process + server)")
-    add_serve_arguments(p)
-    p.set_defaults(func=serve)

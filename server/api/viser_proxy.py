@@ -36,6 +36,8 @@ from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
 
+from server.api.security import origin_allowed
+
 __all__ = ["viser_proxy_router"]
 
 #: upstream response headers passed on (hop-by-hop and length are the proxy's own)
@@ -95,11 +97,8 @@ def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host:
     async def relay(ws: WebSocket, path: str) -> None:
         # the HTTP middleware does not see websockets: apply the app's token and origin rules
         guard = getattr(ws.app.state, "token_ok", None)
-        origin = ws.headers.get("origin")
-        host = ws.headers.get("host", "")
-        if (guard is not None and not guard(ws.headers, ws.query_params, ws.cookies)) or (
-                origin and origin.split("://", 1)[-1] != host
-                and origin not in getattr(ws.app.state, "cors_origins", ())):
+        if (guard is not None and not guard(ws.headers, ws.query_params, ws.cookies)) or not origin_allowed(
+                ws.headers.get("origin"), ws.headers.get("host"), getattr(ws.app.state, "cors_origins", ())):
             await ws.close(code=1008)
             return
         query = ws.url.query

@@ -1,7 +1,7 @@
 """The viser 3D view of the SEA and its gain GUI, fed from the shared-memory ring.
 
     view = ViserView(client, port=8081, set_params=..., set_human_hold=...)
-    view = ViserView.for_hub(hub, port=8081)   # or wired to a server.api.app.Hub, as `sealab serve` does
+    view = ViserView.for_hub(hub, port=8081)   # or wired to a server.api.hub.Hub, as `sealab serve` does
     view.start()          # viser's server on ``port`` + a refresh thread at ``refresh_hz``
     ...
     view.stop()           # safe to call twice
@@ -204,7 +204,7 @@ class ViserView:
 
     @classmethod
     def for_hub(cls, hub: Any, *, port: int, **kwargs: Any) -> ViserView:
-        """The view of ``hub``'s loop (a :class:`server.api.app.Hub`) wired as ``sealab serve``
+        """The view of ``hub``'s loop (a :class:`server.api.hub.Hub`) wired as ``sealab serve``
         wires it: a GUI edit is checked against :data:`PARAM_LIMITS`/:data:`CHOICES` as
         ``PATCH /api/params`` checks it (a browser's viser client does not clamp what it
         sends, and the loop accepts any valid configuration), then sent as

@@ -2,8 +2,9 @@
 
 Runs the real-time loop shape of the control process (sleep-then-spin waiter, gc frozen, its
 GIL switch interval,
-``read → ControlStack.step → write``, fig4b's controller and reference) for ``args.seconds``
-on :class:`~hardware.can_backend.EmulatedCanBackend`, then the same loop on
+``read → ControlStack.step → write``, fig4b's controller and reference) for ``seconds``
+on :class:`~hardware.can_backend.EmulatedCanBackend`, then the device in a process of its own
+(``sealab emulated-device`` over the loopback ``sealab-tcp`` bus), then the same loop on
 :class:`~hardware.sim.SimBackend`, and reports:
 
 - missed / stale feedback frames, the longest run of misses;
@@ -13,13 +14,11 @@ on :class:`~hardware.can_backend.EmulatedCanBackend`, then the same loop on
   the CAN path adds at p99 (target ≤ 100 µs);
 - wake-up lateness p99 and missed deadlines of the loop.
 
-Usage: ``bench_can(args)`` with ``args.seconds`` (default 60) and ``args.json``; also
-``python -m server.bench.can --seconds 60 [--json] [--rt]``.
+Usage: ``sealab bench can [--seconds 60] [--rt] [--json]``, or ``bench_can(seconds=60, rt=False)``.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import sys
 import time
@@ -96,16 +95,16 @@ def run_loop(backend: Any, seconds: float, *, preset: str = "fig4b", tick_rate_h
             "faults": faults}
 
 
-def bench_can(args: Any) -> dict[str, Any]:
-    """All figures of the CAN-backend issue (see the module docstring); prints them unless
-    ``args.json`` (then one JSON object)."""
+def bench_can(*, seconds: float = 60.0, rt: bool = False) -> dict[str, Any]:
+    """All figures of the CAN-backend issue (see the module docstring) over ``seconds`` s per
+    backend; ``rt``: run the measuring loop real-time (SCHED_FIFO 80 on the loop's CPU)."""
     from hardware.can_backend import EmulatedCanBackend
     from hardware.sim import SimBackend
 
-    seconds = float(getattr(args, "seconds", 60.0) or 60.0)
+    seconds = float(seconds)
     rate = 2000.0
     out: dict[str, Any] = {"seconds": seconds, "tick_rate_hz": rate, "bitrate_bit_s": 1_000_000}
-    if getattr(args, "rt", False):
+    if rt:
         from server.rt import configure_realtime, default_loop_cpu
 
         # as `sealab control` does: FIFO 80 on the loop's CPU, before the device thread starts
@@ -153,8 +152,8 @@ def bench_can(args: Any) -> dict[str, Any]:
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
-    dev_proc = subprocess.Popen([sys.executable, "-m", "hardware.emulated_device", "--channel", f"127.0.0.1:{port}",
-                                 "--listen", "--status-interval", "1"], stdout=subprocess.DEVNULL)
+    dev_proc = subprocess.Popen([sys.executable, "-m", "server.cli", "emulated-device", "--channel",
+                                 f"127.0.0.1:{port}", "--listen", "--status-interval", "1"], stdout=subprocess.DEVNULL)
     try:
         tcp_b = CanBackend(interface="sealab-tcp", channel=f"127.0.0.1:{port}", tick_rate_hz=rate,
                            bitrate=1_000_000, max_missed=10**9)
@@ -190,19 +189,3 @@ def bench_can(args: Any) -> dict[str, Any]:
     out["target_no_missed_frames"] = out["can_missed_feedback"] == 0 or out["tcp_missed_feedback"] == 0
     out["target_added_p99_le_100us"] = min(out["can_added_rw_p99_us"], out["tcp_added_rw_p99_us"]) <= 100.0
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m server.bench.can", description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=60.0)
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--rt", action="store_true", help="SCHED_FIFO + locked memory first (if permitted)")
-    args = p.parse_args(argv)
-    from server.analysis.tables import print_figures
-
-    print_figures(bench_can(args), as_json=args.json)
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -205,11 +205,3 @@ def run_cyclictest(
     stats["interval_us"] = interval_us
     stats["duration_s"] = loops * interval_us / 1e6
     return stats, ""
-
-
-if __name__ == "__main__":
-    result, reason = run_cyclictest(10.0)
-    if result is None:
-        print("cyclictest unavailable:", reason)
-    else:
-        print({k: v for k, v in result.items()})

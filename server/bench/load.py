@@ -91,7 +91,9 @@ def _rest_load(port: int, rps: float, seconds: float, out: dict[str, Any]) -> No
     out["rest_p95_ms"] = float(np.percentile(lat, 95) * 1e3) if lat else float("nan")
 
 
-def bench_load(args: Any) -> dict[str, Any]:
+def bench_load(*, seconds: float = 60.0, clients: int = 20, rps: float = 200.0) -> dict[str, Any]:
+    """The whole system for ``seconds`` s under load: ``clients`` streaming WebSocket clients
+    and ``rps`` REST requests per second while a recording runs (see the module docstring)."""
     import httpx
 
     from server.bench.loop import RingTiming
@@ -99,9 +101,7 @@ def bench_load(args: Any) -> dict[str, Any]:
     from server.ipc.shm import StateSegment
     from server.rt import default_loop_cpu, keep_off_cpus
 
-    seconds = float(getattr(args, "seconds", 60.0))
-    clients = int(getattr(args, "clients", 20))
-    rps = float(getattr(args, "rps", 200.0))
+    seconds, clients, rps = float(seconds), int(clients), float(rps)
     shm = f"sealab-load-{uuid.uuid4().hex[:8]}"
     with socket.socket() as sk:  # a free port: never talk to another server by mistake
         sk.bind(("127.0.0.1", 0))

@@ -3,6 +3,7 @@ here, not in timed unit tests.
 
 ``core``: one control tick (filters + observers + controller) median and p99 in µs, the
 speed of a 20 s preset relative to real time, and the wall time of a 64-variant sweep.
+``loop``: the control process's timing (see :func:`bench_loop`).
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ def _sweep_64(preset: str = "fig4b") -> tuple[float, int]:
     return time.monotonic() - t0, jobs
 
 
-def bench_core(sweep: bool = True) -> dict[str, Any]:
-    """All figures of the control-core issue."""
+def bench_core(*, quick: bool = False) -> dict[str, Any]:
+    """All figures of the control-core issue; ``quick``: without the 64-variant sweep."""
     from control_core.scenario import get_preset, simulate
 
     out: dict[str, Any] = {}
@@ -76,7 +77,7 @@ def bench_core(sweep: bool = True) -> dict[str, Any]:
         walls.append(time.monotonic() - t0)
     out["preset_fig4b_20s_wall_s"] = statistics.median(walls)
     out["preset_speed_x_realtime"] = 20.0 / statistics.median(walls)
-    if sweep:
+    if not quick:
         wall, jobs = _sweep_64()
         out["sweep_64_fig4b_wall_s"] = wall
         out["sweep_processes"] = jobs
@@ -146,13 +147,14 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_loop(args: Any) -> dict[str, Any]:
+def bench_loop(*, seconds: float = 60.0) -> dict[str, Any]:
     """``sealab bench loop``: the control process on the simulator (running fig4b).
 
-    Phase 1, ``--seconds`` (default 60): only another process reads the ring at 100 Hz (the
+    Phase 1, ``seconds`` (default 60): only another process reads the ring at 100 Hz (the
     issue's condition); this process drains the ring once a second to keep every tick's
     lateness and compute time.  Phase 2, 10 s: commands every 100 ms (apply delay in ticks,
-    ``wait_applied`` latency) and reads of the latest 1000 samples from this process.
+    ``wait_applied`` latency) and reads of the latest 1000 samples from this process (as long
+as phase 1 when that is shorter, at least 2 s).
     cyclictest runs on the same CPU for as long as phase 1 in all, half just before the
     control process starts and half after it ends, so both see the machine over the same
     stretch of time (this VM's tail varies ~2× from minute to minute)."""
@@ -166,7 +168,8 @@ def bench_loop(args: Any) -> dict[str, Any]:
     from server.bench.cyclictest import combine, run_cyclictest
     from server.ipc.client import LoopClient
 
-    seconds = float(getattr(args, "seconds", 60.0))
+    seconds = float(seconds)
+    command_s = min(10.0, max(2.0, seconds))  # phase 2
     name = f"sealab-bench-{uuid.uuid4().hex[:8]}"
     cpu = (os.cpu_count() or 1) - 1
     ct_runs: list[dict[str, Any]] = []
@@ -178,7 +181,7 @@ def bench_loop(args: Any) -> dict[str, Any]:
         return why
 
     reason = cyclictest_half()
-    proc = subprocess.Popen([sys.executable, "-m", "server.loop.control", "--shm", name, "--cpu", str(cpu),
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "control", "--shm", name, "--cpu", str(cpu),
                              "--duration", str(seconds + 60)])  # its start-up line and errors: on our stderr
     out: dict[str, Any] = {}
     try:
@@ -200,7 +203,7 @@ def bench_loop(args: Any) -> dict[str, Any]:
         cmd_ticks, wait_ms, read_ms = [], [], []
         rho = 0.02
         t1 = time.monotonic()
-        while time.monotonic() - t1 < 10.0:
+        while time.monotonic() - t1 < command_s:
             rho = 0.03 if rho == 0.02 else 0.02
             before = seg.write_count
             t_send = time.perf_counter()

@@ -1,7 +1,7 @@
 """Panel figures on this machine: sample-to-browser latency, redraw rate, server CPU.
 
-``bench_panel(args)`` (``args.seconds``: total timed length, split over the three phases,
-at least 5 s each) starts a real ``sealab serve`` (fig4b preset running) and measures:
+``bench_panel(seconds=...)`` (total timed length, split over the three phases, at least 2 s
+each) starts a real ``sealab serve`` (fig4b preset running) and measures:
 
 1. **server path latency**: a Python WebSocket client subscribed like the panel (same
    signals, 60 frames/s, 200 buckets/s: the 10 s window); per binary frame,
@@ -26,16 +26,13 @@ users' computers would; the server pins itself the same way (``sealab serve``).
 The 3D view is hidden in phases 2 and 3: headless chromium renders viser with software
 WebGL on the panel's main thread, which measures this machine's CPU, not the panel.
 
-Usage: ``sealab bench panel --seconds 30 [--json]`` or
-``python -m server.bench.panel --seconds 30 [--json]``.  Needs playwright and
-/usr/bin/chromium (the test extra).
+Usage: ``sealab bench panel --seconds 30 [--json]``.  Needs playwright and /usr/bin/chromium
+(the test extra).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -218,16 +215,16 @@ def server_cpu(h: Any, srv: Any, seg: Any, seconds: float) -> dict[str, Any]:
             "two_clients_redraw_fps": fps, **{f"loop_2_clients_{k}": v for k, v in loop.items()}}
 
 
-def bench_panel(args: Any) -> dict[str, Any]:
-    """All figures of the panel issue (see the module docstring)."""
+def bench_panel(*, seconds: float = 60.0) -> dict[str, Any]:
+    """All figures of the panel issue (see the module docstring), over ``seconds`` s in all
+    (three phases of at least 5 s)."""
     h = _helpers()
     reason = h.chromium_missing()
     if reason:
         raise RuntimeError(f"bench panel needs a browser: {reason}")
     from server.ipc.shm import StateSegment
 
-    seconds = float(getattr(args, "seconds", 30.0) or 30.0)
-    phase = max(5.0, seconds / 3)
+    phase = max(2.0, float(seconds) / 3)
     out: dict[str, Any] = {"phase_s": phase}
     with tempfile.TemporaryDirectory(prefix="sealab-bench-panel-") as logs, \
             h.sealab_server(log_dir=Path(logs)) as srv:  # its log and recordings, removed after
@@ -248,18 +245,3 @@ def bench_panel(args: Any) -> dict[str, Any]:
     out["target_redraw_ge_30fps"] = out["browser_redraw_fps"] >= TARGET_FPS
     out["target_server_cpu_le_30pct"] = out["server_cpu_2_clients_pct"] <= TARGET_SERVER_CPU_PCT
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m server.bench.panel", description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=30.0, help="total timed length, s (three phases)")
-    p.add_argument("--json", action="store_true")
-    from server.analysis.tables import print_figures
-
-    args = p.parse_args(argv)
-    print_figures(bench_panel(args), as_json=args.json)
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

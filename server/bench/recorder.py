@@ -1,6 +1,6 @@
 """Recorder figures on this machine.
 
-``bench_recorder(args)`` (``args.seconds``: length of each live run, s) measures and prints:
+``bench_recorder(seconds=...)`` (length of each live run, s) measures and prints:
 
 1. bytes per sample on disk of a live 2 kHz recording of realistic data (records of the
    ``fig5a`` preset: quasi-SMC chattering, a random disturbance; ``t_ns`` stamped live),
@@ -18,16 +18,13 @@ stand-in that commits given records at a given rate.
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import os
 import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -67,10 +64,11 @@ def say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def bench_recorder(args: Any) -> dict[str, float]:
-    """Measure the recorder's figures (see the module docstring), saying each on stderr;
-    return them. Its files live in a temporary folder, removed however the bench ends."""
-    seconds = float(getattr(args, "seconds", 5.0))
+def bench_recorder(*, seconds: float = 60.0) -> dict[str, float]:
+    """Measure the recorder's figures (see the module docstring) with live runs of
+    ``seconds`` s, saying each on stderr; return them. Its files live in a temporary folder,
+    removed however the bench ends."""
+    seconds = float(seconds)
     tmpdir = Path(tempfile.mkdtemp(prefix="sealab-bench-rec-"))
     try:
         return _bench_recorder(seconds, tmpdir)
@@ -162,20 +160,3 @@ def _bench_recorder(seconds: float, tmpdir: Path) -> dict[str, float]:
     say("kill -9 loss               " + ", ".join(f"{x * 1e3:.0f} ms" for x in losses)
         + f"  (max {out['kill9_loss_s_max'] * 1e3:.0f} ms)")
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m server.bench.recorder [--seconds S] [--json]``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(prog="python -m server.bench.recorder")
-    p.add_argument("--seconds", type=float, default=5.0)
-    p.add_argument("--json", action="store_true")
-    args = p.parse_args(argv)
-    from server.analysis.tables import print_figures
-
-    print_figures(bench_recorder(args), as_json=args.json)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

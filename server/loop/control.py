@@ -1,7 +1,8 @@
 """The control process: read → observe → control → write at 2 kHz, one record per tick
 into the shared-memory ring, commands from the command block.
 
-Run it with ``sealab control`` (``sealab serve`` starts it too).  It owns the backend and
+Run it with ``sealab control`` (``sealab serve`` starts it too; the command line in
+``server/cli/control.py`` parses the arguments and calls :func:`run_process`).  It owns the backend and
 keeps running when the server dies or restarts.
 
 Every tick (:meth:`ControlLoop.tick`)::
@@ -12,6 +13,14 @@ Every tick (:meth:`ControlLoop.tick`)::
     safety checks, ControlStack.step()            -> τ_m
     backend.write(τ_m)
     fill and commit the state record; ack the command
+
+Starts (``control_core/approach.py``): every preset (unless a reset simulator), every entry
+into position or force control and every new reference of the running mode goes through an
+approach — a bounded move to the reference's start, a settle, for force the contact and a
+force ramp — held by a quiet DOb + SMC; then the experiment's own controller engages
+bumplessly (estimates carried on, torque-rate limited for ``engage_s``) and its clock starts
+(``preset.t0_s``/``seq0`` in the status).  The record field ``phase`` marks every tick.  A
+fault, an e-stop, ``disable`` or ``mode: idle`` stops an approach like any experiment.
 
 Faults (bit values in :class:`Fault`) latch: the backend goes to its safe state (zero
 torque), the mode drops to idle, and everything but ``clear_fault``/``estop`` is refused
@@ -31,8 +40,12 @@ op                  fields
 ``safety``          ``set``: {SafetyLimits field: value}
 ``reference``       ``reference``: JSON reference; ``kind``: position | force (default: mode)
 ``preset``          ``name`` or ``scenario`` (a full ``Scenario.to_dict()``); ``settings`` (as
-                    ``sealab sim --set``); ``reset`` (sim: put the actuator at the
-                    preset's start; default true); starts the experiment now
+                    ``sealab sim --set``); ``reset`` (simulator: put the actuator at the
+                    preset's start and start the experiment at once, as ``sealab sim``;
+                    default: the simulator's ``resets_presets``, true for ``sim``, false for
+                    an emulated device).  Without a reset (hardware, or ``reset: false``) the
+                    experiment starts through its approach (below)
+``approach``        ``set``: {ApproachSettings field: value} (``control_core/approach.py``)
 ``rho_schedule``    ``points``: [[t_s from now, factor], ...] (empty clears)
 ``enable``          re-arm a disabled backend
 ``disable``         zero torque (backend safe stop) without a fault
@@ -47,30 +60,38 @@ op                  fields
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
 import math
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import Any
 
+from control_core.approach import PHASE_CODES, Approach, ApproachSettings
 from control_core.controllers import MODE_CODES, MODES, ControlStack
 from control_core.params import ControllerConfig, ParameterError, SafetyLimits, flatten, with_updates
 from control_core.references import Reference, reference_from_dict
 from control_core.scenario import Scenario, _schedule_value, apply_settings, get_preset
-from hardware import Backend, BackendError, BackendIOError, BackendState, BackendTimeoutError, Feedback, create_backend
+from hardware import (
+    Backend,
+    BackendError,
+    BackendIOError,
+    BackendState,
+    BackendTimeoutError,
+    Feedback,
+    SimulatorControls,
+    backend_class,
+)
 from server.ipc.shm import CommandDecodeError, StateSegment
 from server.protocol.commands import ACK_INVALID, ACK_REFUSED, CommandError, Fault, fault_names
 from server.protocol.layout import ACK_OK, WriterState, record_filler
 from server.protocol.strict_json import json_safe as _json_clean
 from server.rt import DEFAULT_SPIN_NS
-from server.settings import DEFAULT_SHM_NAME
+from server.settings import DEFAULT_SHM_NAME, DEFAULT_TICK_RATE_HZ
 
 _clock_ns = time.monotonic_ns
 _fill_from_feedback = record_filler("feedback")  # the record fields taken from the backend's reading
@@ -89,8 +110,8 @@ LOOP_SWITCH_INTERVAL_S = 50e-6
 the process that holds the GIL when the loop wakes (command worker, emulated CAN device)
 gives it back within this time."""
 
-__all__ = ["ACK_INVALID", "ACK_REFUSED", "CommandError", "ControlLoop", "DEFAULT_SHM_NAME", "Fault", "fault_names",
-           "main", "register"]
+__all__ = ["ACK_INVALID", "ACK_REFUSED", "CommandError", "ControlLoop", "DEFAULT_SHM_NAME", "Fault", "build_backend",
+           "fault_names", "run_process"]
 
 class ControlLoop:
     """The loop's state and one :meth:`tick`; :meth:`run` paces it in real time.
@@ -110,8 +131,19 @@ class ControlLoop:
         cfg = config or ControllerConfig()
         if cfg.tick_rate_hz != self.tick_rate_hz:
             cfg = replace(cfg, tick_rate_hz=self.tick_rate_hz)
-        self.stack = ControlStack(cfg)
         self.safety = safety or SafetyLimits()
+        #: how experiments start (control_core.approach); op ``approach`` changes it
+        self.approach_settings = ApproachSettings()
+        self.stack = self._new_stack(cfg)
+        #: the approach to the next experiment's start (None: none running or pending)
+        self._approach: Approach | None = None
+        self._on_start: Callable[[], None] | None = None  #: installs the experiment when the approach ends
+        #: an approach to create at the next reading: (mode, start position, start force)
+        self._approach_request: tuple[str, float | None, float] | None = None
+        self._last_theta_rad = 0.0
+        self._user_config = cfg  #: the controller a manual entry returns to after its approach
+        #: the references given (the stack follows the approach's own while approaching)
+        self._user_refs: dict[str, Reference] = {"position": self.stack.position_ref, "force": self.stack.force_ref}
         self.fault = 0
         self.enabled = True
         self.ref_t0 = 0.0  #: loop time at which the current reference's t = 0
@@ -134,7 +166,8 @@ class ControlLoop:
         self._pending_ack: tuple[int, int, str] | None = None
         self.t_s = 0.0
         self.last_fault_reason = ""
-        self._is_sim = hasattr(backend, "set_environment") or hasattr(backend, "device")
+        self._simulator = backend.simulator()  # None: real hardware (no sim commands)
+        self._is_sim = self._simulator is not None
         # Commands are validated and their objects built off the tick ("prepared"), by a
         # worker thread when the loop runs in real time; the tick only swaps them in.  The
         # shadow holds the configuration as the already-prepared commands leave it.
@@ -148,15 +181,13 @@ class ControlLoop:
         self._worker_busy = False
 
     # -- commands ---------------------------------------------------------------------
-    def _sim(self) -> Any:
-        """The simulator object behind the backend (SimBackend, or an emulated CAN device)."""
-        b = self.backend
-        if hasattr(b, "set_environment"):
-            return b
-        dev = getattr(b, "device", None)
-        if dev is not None and hasattr(dev, "set_environment"):
-            return dev
-        raise CommandError("this backend has no simulator controls", ACK_REFUSED)
+    def _sim(self) -> SimulatorControls:
+        """The simulator controls of the backend (``backend.simulator()``: SimBackend itself,
+        or an emulated CAN device); refuses (ACK_REFUSED) on a backend without them."""
+        sim = self._simulator
+        if sim is None:
+            raise CommandError(f"refused: the {self.backend.name} backend has no simulator controls", ACK_REFUSED)
+        return sim
 
     def prepare(self, payload: dict[str, Any]) -> list[Callable[[], None]]:
         """Validate a command and return the actions that apply it (nothing applied yet).
@@ -188,7 +219,7 @@ class ControlLoop:
             raise CommandError("each op must be an object with a string 'op'")
         kind = op["op"]
         faulted = self.fault != 0
-        if faulted and kind not in ("clear_fault", "estop", "sim", "disable", "safety"):
+        if faulted and kind not in self._FAULT_OK:
             raise CommandError(f"refused: fault latched ({', '.join(fault_names(self.fault))}); clear it first",
                                ACK_REFUSED)
         if kind == "mode":
@@ -214,6 +245,13 @@ class ControlLoop:
                 raise CommandError("tick_rate_hz is fixed by the control process (restart it to change)")
             staged["config"] = new
             return [lambda: self.stack.configure(new)]
+        if kind == "approach":
+            updates = op.get("set")
+            if not isinstance(updates, dict) or not updates:
+                raise CommandError("'set' must be a non-empty object of ApproachSettings field: value")
+            new_a = with_updates(self.approach_settings if "approach" not in staged else staged["approach"], updates)
+            staged["approach"] = new_a
+            return [lambda: self._set_approach_settings(new_a)]
         if kind == "safety":
             updates = op.get("set")
             if not isinstance(updates, dict) or not updates:
@@ -299,46 +337,206 @@ class ControlLoop:
         scn = apply_settings(scn, settings)
         if scn.controller.tick_rate_hz != self.tick_rate_hz:
             scn = replace(scn, controller=replace(scn.controller, tick_rate_hz=self.tick_rate_hz))
-        reset = bool(op.get("reset", True))
+        reset = op.get("reset")
+        if reset is not None and not isinstance(reset, bool):
+            raise CommandError(f"'reset' must be true, false or null, got {reset!r}")
         ref = scn.build_reference()
         dists = scn.build_disturbances()
         env = scn.build_environment()
         # on hardware the environment is physical and nothing can be injected: the preset
         # then sets the controller, reference and mode only
         sim = self._sim() if self._is_sim else None
-        stack = ControlStack(scn.controller)
+        # a reset simulator is at the start already (at rest, as `sealab sim` starts); any
+        # other start (hardware, or the simulator keeping its state) goes through the approach
+        reset = sim is not None and (sim.resets_presets if reset is None else reset)
+        approach = not reset and self.approach_settings.enabled
+        stack = self._new_stack(_holding_config(scn.controller) if approach else scn.controller)
         stack.set_reference(ref, kind=scn.mode, blend=False)
-        stack.set_mode(scn.mode)
         plant = sim.make_plant(scn.plant) if sim is not None else None
         staged["config"] = scn.controller
-        return lambda: self._apply_preset(scn, stack, dists, env, sim, plant, reset)
+        return lambda: self._apply_preset(scn, stack, ref, dists, env, sim, plant, reset, approach)
 
-    def _apply_preset(self, scn: Scenario, stack: ControlStack, dists, env, sim, plant, reset: bool) -> None:
+    def _apply_preset(self, scn: Scenario, stack: ControlStack, ref: Reference, dists, env, sim, plant,
+                      reset: bool, approach: bool) -> None:
         if sim is not None:
             sim.set_plant(plant)
             sim.set_environment(env)
             sim.clear_disturbances()
-            for d in dists.items:
-                sim.inject(d)
             if reset:
                 self._sim_reset(sim, scn.q0_rad)
+        if not reset:
+            stack.take_state(self.stack)  # bumpless: the estimates and the torque carry on
         self.stack = stack
-        self.ref_t0 = self.t_s
-        self._set_rho_schedule(tuple(scn.rho_schedule))
-        self.preset = {"name": scn.name, "t0_s": self.t_s, "seq0": self.ticks, "scenario": scn.to_dict()}
+        self._cancel_approach()
+        self._user_config = scn.controller
+        self._user_refs[scn.mode] = ref
+        self.preset = {"name": scn.name, "t0_s": None, "seq0": None, "scenario": scn.to_dict(),
+                       "reset": reset, "approach": None}
 
-    def _sim_reset(self, sim: Any, q0: float) -> None:
+        def start() -> None:
+            st = self.stack
+            if st.config != scn.controller:
+                st.configure(scn.controller)  # the experiment's own switching law and gains
+            st.set_mode(scn.mode)
+            st.set_reference(ref, kind=scn.mode)  # blended from where the actuator is, as `sealab sim`
+            # a reset simulator starts at rest at the start as `sealab sim` does, and runs its
+            # experiment the same, tick for tick; any other start engages rate-limited
+            st.engage(rate_limit=not reset)
+            self.ref_t0 = self.t_s
+            self._set_rho_schedule(tuple(scn.rho_schedule))
+            if sim is not None:
+                for d in dists.items:  # their times count from the experiment's start
+                    sim.inject(d)
+            assert self.preset is not None
+            self.preset.update(t0_s=self.t_s, seq0=self.ticks)
+            self._status_dirty = True
+
+        if not approach:
+            start()
+            return
+        self.preset["approach"] = {"t0_s": self.t_s, "seq0": self.ticks}
+        if scn.mode == "position":
+            self._begin_approach("position", start, start_position_rad=ref.at(0.0)[0])
+        else:
+            # a force preset against a wall first goes to its start position (where `sealab
+            # sim` starts it: the distance to the wall is part of the experiment), unless its
+            # first force needs the contact: then it seeks the contact from here.  Against a
+            # free or a human environment the position is not the experiment's: the force is
+            # ramped where the link is.
+            wall = scn.environment.get("type") == "wall"
+            self._begin_approach("force", start, start_position_rad=scn.q0_rad if wall else None,
+                                 start_force_Nm=ref.at(0.0)[0])
+
+    def _sim_reset(self, sim: SimulatorControls, q0: float) -> None:
         sim.reset_state(q0)
         self.stack.restart_measurements()  # the angles jump: no false velocity in the estimates
 
     def _set_mode(self, mode: str) -> None:
-        self.stack.set_mode(mode)
-        self.preset = None if mode == "idle" else self.preset
+        st = self.stack
+        if mode == "idle" or not self.approach_settings.enabled:
+            self._cancel_approach()
+            st.set_mode(mode)
+            self.preset = None if mode == "idle" else self.preset
+            return
+        if mode == (self._approach_mode() or st.mode):
+            return  # already running in that mode, or approaching it
+        self.preset = None
+        user_cfg = st.config if self._approach_mode() is None else self._user_config
+        self._start_manual(mode, self._user_refs[mode], user_cfg)
 
     def _set_reference(self, ref: Reference, kind: str | None) -> None:
-        self.ref_t0 = self.t_s
-        self.stack.set_reference(ref, kind=kind)
+        st = self.stack
+        running = self._approach_mode() or st.mode
+        kind = kind or ("force" if running == "force" else "position")
+        self._user_refs[kind] = ref
         self.preset = None
+        if running == "idle" or kind != running or not self.approach_settings.enabled:
+            self.ref_t0 = self.t_s
+            st.set_reference(ref, kind=kind)
+            return
+        user_cfg = st.config if self._approach_mode() is None else self._user_config
+        self._start_manual(kind, ref, user_cfg)
+
+    def _approach_mode(self) -> str | None:
+        """The mode of the experiment being approached (None: no approach)."""
+        if self._approach is not None:
+            return self._approach.mode
+        if self._approach_request is not None:
+            return self._approach_request[0]
+        return None
+
+    # -- the start of an experiment (control_core.approach) -------------------------------
+    def _new_stack(self, config: ControllerConfig) -> ControlStack:
+        st = ControlStack(config)
+        st.engage_rate_Nm_s = self.approach_settings.engage_rate_Nm_s
+        st.engage_s = self.approach_settings.engage_s
+        return st
+
+    def _set_approach_settings(self, new: ApproachSettings) -> None:
+        self.approach_settings = new
+        self.stack.engage_rate_Nm_s = new.engage_rate_Nm_s
+        self.stack.engage_s = new.engage_s
+
+    def _start_manual(self, mode: str, ref: Reference, user_cfg: ControllerConfig) -> None:
+        """Enter ``mode`` on reference ``ref`` (rad or N·m) through the approach to its start."""
+        st = self.stack
+        self._cancel_approach()
+        self._user_config = user_cfg
+        hold = _holding_config(user_cfg)
+        if st.config != hold:
+            st.configure(hold)
+
+        def start() -> None:
+            st2 = self.stack
+            if st2.config != user_cfg:
+                st2.configure(user_cfg)
+            st2.set_mode(mode)
+            st2.set_reference(ref, kind=mode)
+            st2.engage()
+            self.ref_t0 = self.t_s
+            self._status_dirty = True
+
+        if mode == "position":
+            self._begin_approach("position", start, start_position_rad=ref.at(0.0)[0])
+        else:
+            self._begin_approach("force", start, start_force_Nm=ref.at(0.0)[0])
+
+    def _begin_approach(self, mode: str, on_start: Callable[[], None], *, start_position_rad: float | None = None,
+                        start_force_Nm: float = 0.0) -> None:
+        """Start the approach of an experiment in ``mode``; ``on_start`` installs it when the
+        link is at its start (called in the tick, with the experiment clock starting there)."""
+        self._approach = None
+        self._approach_request = (mode, start_position_rad, start_force_Nm)
+        self._on_start = on_start
+        self._status_dirty = True
+
+    def _create_approach(self, fb: Feedback) -> Approach:
+        """The approach requested by :meth:`_begin_approach`, from this tick's reading (a
+        command in the same tick may have moved the actuator: a simulator reset)."""
+        mode, start_position_rad, start_force_Nm = self._approach_request
+        self._approach_request = None
+        st = self.stack
+        lim = self.safety
+        q, th = fb.q_rad, fb.theta_rad
+        self.ref_t0 = self.t_s  # the approach's references count from now
+        ap = Approach(self.approach_settings, st.config.nominal, mode, 0.0, q, st.k_nom * (th - q),
+                      start_position_rad=start_position_rad, start_force_Nm=start_force_Nm,
+                      q_limits_rad=(lim.q_min_rad, lim.q_max_rad))
+        self._approach = ap
+        self._install_approach()
+        return ap
+
+    def _install_approach(self) -> None:
+        """Hand the approach's current reference and mode to the stack (blended from where
+        the actuator is; a mode change engages the controller with its rate limit)."""
+        ap = self._approach
+        assert ap is not None
+        ap.changed = False
+        self.stack.set_mode(ap.stack_mode)
+        self.stack.set_reference(ap.reference, kind=ap.stack_mode)
+        self._status_dirty = True
+
+    def _approach_tick(self, ap: Approach, fb: Feedback) -> None:
+        """One tick of the approach (before the controller's step); at its end the experiment
+        starts in this very tick."""
+        st = self.stack
+        q = fb.q_rad
+        phase = ap.phase
+        if ap.update(self.t_s - self.ref_t0, q, st.out.q_dot_rad_s, st.k_nom * (fb.theta_rad - q)):
+            on_start = self._on_start
+            self._approach = self._on_start = None
+            if on_start is not None:
+                on_start()
+            return
+        if ap.changed:
+            self._install_approach()
+        if ap.phase != phase:
+            self._status_dirty = True
+
+    def _cancel_approach(self) -> None:
+        self._approach = None
+        self._approach_request = None
+        self._on_start = None
 
     def _set_rho_schedule(self, sched: tuple) -> None:
         self.rho_schedule = sched
@@ -352,6 +550,7 @@ class ControlLoop:
         self.enabled = True
 
     def _disable(self) -> None:
+        self._cancel_approach()
         self.stack.set_mode("idle")
         if self.backend.state == BackendState.ACTIVE:
             self.backend.safe_stop()
@@ -361,6 +560,7 @@ class ControlLoop:
         self.fault = 0
         self.last_fault_reason = ""
         self.seg.set_fault(0)
+        self._cancel_approach()
         self.stack.set_mode("idle")
         if self.backend.state in (BackendState.SAFE_STOPPED, BackendState.FAULTED):
             self.backend.resume()
@@ -392,9 +592,14 @@ class ControlLoop:
             "fault_reason": self.last_fault_reason,
             "safety": flatten(self.safety),
             "preset": preset,
-            "reference": {"position": st.position_ref.to_dict(), "force": st.force_ref.to_dict(),
+            "reference": {"position": self._user_refs["position"].to_dict(),
+                          "force": self._user_refs["force"].to_dict(),
                           "t0_s": self.ref_t0},
             "rho_scale": st.rho_scale,
+            "approach": (self._approach.describe() if self._approach is not None else
+                         {"phase": "move", "progress": 0.0, "target": None, "start_force_Nm": None,
+                          "needs_contact": None, "error": ""} if self._approach_request is not None else None),
+            "approach_settings": flatten(self.approach_settings),
             "sim": sim,
             "cmd_version": self.cmd_version,
             "missed_feedback": self.missed_feedback,
@@ -417,6 +622,7 @@ class ControlLoop:
             self.last_fault_reason = reason
         self.seg.set_fault(self.fault)
         self.stack.set_mode("idle")
+        self._cancel_approach()  # an approach stops like any experiment
         if self.backend.state == BackendState.ACTIVE:
             try:
                 self.backend.safe_stop()
@@ -424,7 +630,7 @@ class ControlLoop:
                 pass
 
     #: ops that may run while a fault is latched
-    _FAULT_OK = ("clear_fault", "estop", "sim", "disable", "safety")
+    _FAULT_OK = ("clear_fault", "estop", "sim", "disable", "safety", "approach")
 
     #: ops whose preparation builds costly objects (plants, stacks, random windows): they go
     #: to the worker thread; everything else is prepared by the loop in its idle time
@@ -630,6 +836,7 @@ class ControlLoop:
         (the controller still runs so its outputs are recorded; the torque is zero)."""
         q, th = fb.q_rad, fb.theta_rad
         self.last_q_rad = q
+        self._last_theta_rad = th
         if not (math.isfinite(q) and math.isfinite(th)):
             self.latch(Fault.SENSOR_NONFINITE, "non-finite encoder reading")
             return False
@@ -652,6 +859,11 @@ class ControlLoop:
             if stack.rho_scale != self._rho_published and self.ticks % self._rho_status_every == 0:
                 self._status_dirty = True  # the status follows the schedule (GET /api/status)
         try:
+            if self._approach_request is not None:
+                self._create_approach(fb)
+            if self._approach is not None:
+                self._approach_tick(self._approach, fb)
+                stack = self.stack
             tau = stack.step(self.t_s - self.ref_t0, fb.q_rad, fb.theta_rad)
             tau_cmd = stack.out.tau_cmd_Nm
         except Exception as exc:  # noqa: BLE001 - any controller bug must stop safely
@@ -689,6 +901,16 @@ class ControlLoop:
         rec.mode = MODE_CODES[stack.mode]
         rec.fault = self.fault
         rec.cmd_version = self.cmd_version
+        ap = self._approach
+        if ap is None:
+            if self._approach_request is not None:
+                rec.phase = 1  # move: the approach begins at the next reading
+            else:
+                rec.phase = 5 if stack.mode != "idle" else 0  # run, idle
+            rec.phase_progress = 0.0
+        else:
+            rec.phase = _PHASE_CODES[ap.phase]
+            rec.phase_progress = ap.progress
         if fb is not None:
             _fill_from_feedback(rec, fb)
             rec.tau_s_Nm = stack.k_nom * (fb.theta_rad - fb.q_rad)
@@ -771,20 +993,63 @@ def _validate_schedule(pts: Any) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
+_PHASE_CODES = PHASE_CODES
+
+
+HOLD_G_DOB_RAD_S = 150.0
+"""The position DOb bandwidth while approaching, rad/s, at most: with the paper's encoders a
+lower bandwidth gives far less torque noise for almost the same holding (``sealab sweep
+fig4b --set g_dob=100,250,500``), and the approach needs no fast disturbance rejection."""
+
+
+def _holding_config(cfg: ControllerConfig) -> ControllerConfig:
+    """The controller that holds the link during an approach: ``cfg`` with the proposed
+    DOb + SMC (sgn) position law and a quiet DOb (:data:`HOLD_G_DOB_RAD_S`); the
+    experiment's own law and gains take over at its start, bumplessly (the estimates carry
+    on, a Continuous-SMC integral starts from the torque applied)."""
+    p = cfg.position
+    if p.variant != "proposed" or p.switching != "sgn":
+        cfg = replace(cfg, position=replace(p, variant="proposed", switching="sgn"))
+    o = cfg.observer
+    if o.g_dob_rad_s > HOLD_G_DOB_RAD_S:
+        cfg = replace(cfg, observer=replace(o, g_dob_rad_s=HOLD_G_DOB_RAD_S))
+    return cfg
+
+
 # -- process entry point --------------------------------------------------------------
 
-def build_backend(name: str, tick_rate_hz: float, options: dict[str, Any] | None = None) -> Backend:
-    """Create (not open) the backend ``name`` with its options."""
-    opts = dict(options or {})
-    return create_backend(name, tick_rate_hz=tick_rate_hz, **opts)
+def build_backend(name: str, tick_rate_hz: float, options: Mapping[str, Any] | None = None) -> Backend:
+    """Create (not open) the backend ``name`` from its options (:meth:`Backend.from_options`).
+
+    Raises:
+        BackendInitError: unknown backend, or its module cannot be imported.
+        BackendOptionError: an unknown option or a bad value, named in the message.
+    """
+    return backend_class(name).from_options(options, tick_rate_hz=tick_rate_hz)
 
 
-def run_process(args: argparse.Namespace) -> int:
-    """``sealab control``: create the segment, open the backend, run until SIGTERM/SIGINT."""
+def run_process(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = None,
+                rate_hz: float = DEFAULT_TICK_RATE_HZ, shm: str = DEFAULT_SHM_NAME, realtime: bool = True,
+                rt_priority: int = 80, cpu: int | None = None, duration_s: float | None = None,
+                cpu_latency_us: int | None = 0, spin_us: float = DEFAULT_SPIN_NS / 1000) -> int:
+    """The control process (``sealab control``): build the backend, create segment ``shm``,
+    run the loop at ``rate_hz`` (Hz) until SIGTERM/SIGINT or ``duration_s`` (s); returns 0.
+
+    ``realtime``: SCHED_FIFO ``rt_priority`` pinned to ``cpu`` (default: the last CPU),
+    memory locked, the CPU idle-exit latency limited to ``cpu_latency_us`` (µs; None: no
+    limit); what is refused is a warning.  ``spin_us``: busy-wait before each deadline, µs.
+
+    Raises (before anything starts): BackendInitError / BackendOptionError for the backend,
+    ValueError for a bad rate or latency.
+    """
     from server.rt import configure_realtime, default_loop_cpu
 
-    rate = float(args.rate)
-    cpu_latency_us = _cpu_latency(args.cpu_latency_us)  # bad input: refused before anything starts
+    rate = float(rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+    if cpu_latency_us is not None and cpu_latency_us < 0:
+        raise ValueError(f"cpu_latency_us must be >= 0 or None, got {cpu_latency_us!r}")
+    be = build_backend(backend, rate, backend_options)  # bad options: refused before anything starts
     stop_flag = {"stop": False}
 
     def _stop(signum, frame):
@@ -792,74 +1057,26 @@ def run_process(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    options = json.loads(args.backend_options) if args.backend_options else {}
-    backend = build_backend(args.backend, rate, options)
     from server.ipc.shm import remove_stale_segments
 
     for removed in remove_stale_segments():  # segments of crashed control processes
         print(f"sealab control: {removed.message()}", file=sys.stderr, flush=True)
-    seg = StateSegment.create(args.shm, tick_rate_hz=rate)
+    seg = StateSegment.create(shm, tick_rate_hz=rate)
     try:
         # real-time first: threads a backend starts (e.g. the emulated CAN device) inherit the
         # loop's policy and CPU, so they hand the GIL back and forth on one CPU with it
-        if not args.no_rt:
-            cpu = args.cpu if args.cpu is not None else default_loop_cpu()
-            for w in configure_realtime(args.rt_priority, cpu, cpu_latency_us=cpu_latency_us):
+        if realtime:
+            for w in configure_realtime(rt_priority, cpu if cpu is not None else default_loop_cpu(),
+                                        cpu_latency_us=cpu_latency_us):
                 print(f"sealab control: warning: {w}", file=sys.stderr)
-        loop = ControlLoop(backend, seg, tick_rate_hz=rate)  # run() opens the backend
-        print(f"sealab control: {args.backend} backend at {rate:g} Hz, shared memory {args.shm!r}, pid {os.getpid()}",
+        loop = ControlLoop(be, seg, tick_rate_hz=rate)  # run() opens the backend
+        print(f"sealab control: {backend} backend at {rate:g} Hz, shared memory {shm!r}, pid {os.getpid()}",
               file=sys.stderr, flush=True)
-        loop.run(duration_s=args.duration, stop=lambda: stop_flag["stop"], spin_ns=int(args.spin_us * 1000))
+        loop.run(duration_s=duration_s, stop=lambda: stop_flag["stop"], spin_ns=int(spin_us * 1000))
     finally:
         try:
-            backend.close()
+            be.close()
         finally:
             seg.set_state(WriterState.STOPPED)
             seg.close(unlink=True)
     return 0
-
-
-def _cpu_latency(value: str) -> int | None:
-    """``--cpu-latency-us``: an integer ≥ 0, or 'off' (None: no limit)."""
-    if str(value).strip().lower() == "off":
-        return None
-    try:
-        v = int(value)
-    except ValueError:
-        raise SystemExit(f"sealab control: --cpu-latency-us must be an integer >= 0 or 'off', got {value!r}") from None
-    if v < 0:
-        raise SystemExit(f"sealab control: --cpu-latency-us must be >= 0 or 'off', got {v}")
-    return v
-
-
-def add_control_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", default="sim", help="backend name: sim, can, can-emulated")
-    p.add_argument("--backend-options", default="", help="JSON object of backend options")
-    p.add_argument("--rate", type=float, default=2000.0, help="tick rate, Hz")
-    p.add_argument("--shm", default=DEFAULT_SHM_NAME, help="shared-memory segment name")
-    p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority (if permitted)")
-    p.add_argument("--cpu", type=int, default=None, help="CPU to pin the loop to (default: the last)")
-    p.add_argument("--no-rt", action="store_true", help="no real-time scheduling or pinning")
-    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    p.add_argument("--cpu-latency-us", default=os.environ.get("SEALAB_CPU_LATENCY_US", "0"),
-                   help="longest CPU idle-exit latency while the loop runs, µs (0: idle CPUs poll, "
-                        "the best timing, more power; 'off': no limit)")
-    p.add_argument("--spin-us", type=float, default=float(os.environ.get("SEALAB_SPIN_US", DEFAULT_SPIN_NS / 1000)),
-                   help="busy-wait this long before each deadline, µs (more: fewer late wake-ups, more CPU)")
-
-
-def register(sub: Any) -> None:
-    """Add ``sealab control`` to the CLI."""
-    p = sub.add_parser("control", help="run the 2 kHz control process (no server)")
-    add_control_arguments(p)
-    p.set_defaults(func=run_process)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="sealab control")
-    add_control_arguments(p)
-    return run_process(p.parse_args(argv))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

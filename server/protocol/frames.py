@@ -1,6 +1,6 @@
 """The binary frame of the WebSocket stream ``/ws/stream``: one definition, used by the
 server to pack it and held equal to the panel's ``web/js/core/protocol.js`` by
-``tests/test_web_protocol.py``.
+``tests/web/test_web_protocol.py``.
 
 Layout (little-endian), then the frame's arrays (see docs/api.md "Live stream")::
 

@@ -107,6 +107,9 @@ RECORD_FIELDS: tuple[Field, ...] = (
     Field("d4_hat_rad_s2", "f8", "rad/s²", "estimated motor-side disturbance d4", "out.d4"),
     Field("d_force_hat_rad_s2", "f8", "rad/s²", "estimated disturbance of the force loop", "out.d_force"),
     Field("sigma", "f8", "", "sliding variable", "out.sigma"),
+    Field("phase", "u1", "", "start phase: 0 idle, 1 move, 2 settle, 3 contact, 4 force, 5 run, 6 failed "
+                             "(control_core.approach.PHASES)"),
+    Field("phase_progress", "f4", "", "progress of the start phase, 0 to 1"),
     Field("lateness_ns", "i4", "ns", "wake-up lateness against the tick deadline"),
     Field("compute_ns", "i4", "ns", "time from wake-up to record commit"),
     Field("overruns", "u4", "", "cumulative missed deadlines"),
@@ -129,6 +132,7 @@ _CTYPES = {
     "i4": ctypes.c_int32,
     "i1": ctypes.c_int8,
     "u1": ctypes.c_uint8,
+    "f4": ctypes.c_float,
 }
 
 

@@ -28,7 +28,7 @@ little-endian unsigned integers, delta-coded against the previous record (wrappi
 split into byte planes (all first bytes, all second bytes, ...).  Slowly changing signals
 then leave long runs of equal high bytes that the chunk's zstd removes; the result is exact
 (NaN payloads included) at about 123 B per sample, and about 137 B per sample with the plot
-and transform channels (``python -m server.bench.recorder``). Foxglove plots the decimated
+and transform channels (``sealab bench recorder``). Foxglove plots the decimated
 ``/sealab/state`` (floats rounded to :data:`PLOT_DIGITS` significant digits, times exact);
 the exact data are read back by :func:`read_recording`. The field list the block was
 written with is stored in the channel metadata (``fields``: JSON list of ``[name, dtype]``),

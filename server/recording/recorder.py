@@ -11,9 +11,10 @@ Two run forms, same code:
         ...
         summary = rec.stop()          # drains what the writer wrote until now, then closes
 
-(b) a subprocess, so recording never competes with the web server for the GIL::
+(b) a subprocess, so recording never competes with the web server for the GIL
+    (:func:`run_recorder_process`, started as a hidden subcommand of the command line)::
 
-        python -m server.recording.recorder --shm sealab --out recordings/run.mcap [--name N]
+        python -m server.cli _recorder --shm sealab --out recordings/run.mcap [--name N]
                [--notes TEXT] [--metadata JSON|@file] [--config JSON|@file] [--backlog]
 
     stdin takes JSON lines: ``{"channel": "command", "payload": {...}, "t_ns": 123}`` logs an
@@ -34,7 +35,6 @@ Exceptions: :class:`RecorderError`; :class:`~server.ipc.shm.SegmentNotFound` fro
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import os
@@ -45,7 +45,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import IO, Any
@@ -57,7 +57,11 @@ from server.protocol.layout import LAYOUT_HASH, LAYOUT_VERSION
 from server.recording.mcap_io import CODEC, RecordingError, RecordingWriter, topic_for
 from server.settings import PACKAGE_ROOT
 
-__all__ = ["Recorder", "RecorderError", "RecorderProcess", "main"]
+__all__ = ["RECORDER_COMMAND", "Recorder", "RecorderError", "RecorderProcess", "run_recorder_process"]
+
+RECORDER_COMMAND = ("-m", "server.cli", "_recorder")
+"""How the subprocess form is started (after the Python executable): the command line's
+hidden ``_recorder`` subcommand, which calls :func:`run_recorder_process`."""
 
 REPO = PACKAGE_ROOT  # git describes the checkout; PYTHONPATH and cwd of the subprocess
 
@@ -410,14 +414,6 @@ class Recorder:
 # ---------------------------------------------------------------------- subprocess form
 
 
-def _json_arg(text: str | None) -> Any:
-    if text is None:
-        return None
-    if text.startswith("@"):
-        text = Path(text[1:]).read_text()
-    return json.loads(text)
-
-
 def _emit(out: IO[str], lock: threading.Lock, obj: Mapping[str, Any]) -> None:
     """One JSON line to the server; a server that has gone (closed pipe) is not an error:
     the recording is finished all the same."""
@@ -456,27 +452,23 @@ def _stdin_loop(rec: Recorder, out: IO[str], lock: threading.Lock) -> None:
         rec.request_stop()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m server.recording.recorder`` (see the module docstring)."""
-    p = argparse.ArgumentParser(prog="python -m server.recording.recorder",
-                                description=(__doc__ or "").split("\n")[0])
-    p.add_argument("--shm", required=True, help="shared-memory segment name")
-    p.add_argument("--out", required=True, help="output .mcap file")
-    p.add_argument("--name", default="")
-    p.add_argument("--notes", default="")
-    p.add_argument("--metadata", help="JSON object (or @file) of plant/controller parameters")
-    p.add_argument("--config", help="JSON object (or @file): experiment configuration")
-    p.add_argument("--backlog", action="store_true", help="also record what is in the ring now")
-    p.add_argument("--flush-interval", type=float, default=0.25, help="s, at most 0.5")
-    p.add_argument("--wait", type=float, default=0.0, help="wait up to this for the segment, s")
-    args = p.parse_args(argv)
+def run_recorder_process(*, shm: str, path: str | os.PathLike[str], name: str = "", notes: str = "",
+                         metadata: Mapping[str, Any] | None = None, config: Mapping[str, Any] | None = None,
+                         backlog: bool = False, flush_interval_s: float = 0.25, wait_s: float = 0.0) -> int:
+    """The subprocess form (see the module docstring): record segment ``shm`` into ``path``
+    until stdin closes, ``{"op": "stop"}``, SIGTERM or SIGINT, talking JSON lines on
+    stdin/stdout.  ``wait_s``: wait up to this long for the segment, s.  Returns the exit
+    status: 0, 2 when it cannot start (reported on stdout), 1 after an error while recording."""
     out, lock = sys.stdout, threading.Lock()
-    rec = Recorder(
-        args.shm, args.out, name=args.name, notes=args.notes,
-        metadata=_json_arg(args.metadata), config=_json_arg(args.config),
-        backlog=args.backlog, flush_interval_s=args.flush_interval,
-    )
-    deadline = time.monotonic() + args.wait
+    try:
+        rec = Recorder(
+            shm, path, name=name, notes=notes, metadata=metadata, config=config,
+            backlog=backlog, flush_interval_s=flush_interval_s,
+        )
+    except (RecorderError, ValueError) as exc:
+        _emit(out, lock, {"event": "error", "message": f"{type(exc).__name__}: {exc}"})
+        return 2
+    deadline = time.monotonic() + wait_s
     while True:
         try:
             rec.open()
@@ -508,7 +500,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 class RecorderProcess:
-    """Run and talk to the subprocess form (``python -m server.recording.recorder``) from Python.
+    """Run and talk to the subprocess form (:func:`run_recorder_process`) from Python.
 
     Same keyword arguments as :class:`Recorder` for what the command line takes. The child
     is started by :meth:`start`, which waits for its ``started`` line.
@@ -532,7 +524,7 @@ class RecorderProcess:
         python: str = sys.executable,
     ) -> None:
         self.path = Path(path)
-        self.argv = [python, "-m", "server.recording.recorder", "--shm", segment_name, "--out",
+        self.argv = [python, *RECORDER_COMMAND, "--shm", segment_name, "--out",
                      str(self.path), "--name", name, "--notes", notes,
                      "--flush-interval", str(flush_interval_s), "--wait", str(wait_s)]
         if metadata is not None:
@@ -637,6 +629,3 @@ class RecorderProcess:
             self.proc.kill()
             self.proc.wait()
 
-
-if __name__ == "__main__":
-    sys.exit(main())

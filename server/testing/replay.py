@@ -4,12 +4,12 @@ given rate, standing in for the control process (recorder tests and benchmarks).
     with ReplayWriter(name, records, rate=2000.0) as w:
         w.go(); ...; w.wait_done()
 
-``python -m server.testing.replay --shm NAME --npy FILE.npy`` is the process itself.
+The process itself is :func:`run_replay`, started as the command line's hidden ``_replay``
+subcommand (``python -m server.cli _replay --shm NAME --records FILE.npy``).
 """
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import json
 import os
@@ -19,7 +19,6 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -28,40 +27,38 @@ from server.ipc.shm import StateSegment
 from server.protocol.layout import RECORD_DTYPE, WriterState
 from server.settings import PACKAGE_ROOT
 
-__all__ = ["ReplayWriter", "replay_main"]
+__all__ = ["REPLAY_COMMAND", "ReplayWriter", "run_replay"]
+
+REPLAY_COMMAND = ("-m", "server.cli", "_replay")
+"""How the replay process is started (after the Python executable)."""
 
 
-def replay_main(argv: Sequence[str] | None = None) -> int:
-    """``replay``: create segment ``--shm`` and commit the records of ``--records``.
+def run_replay(*, shm: str, records: str | os.PathLike[str], rate_hz: float = 2000.0, tick_rate_hz: float = 2000.0,
+               capacity: int = 65536, go: bool = False, loop: bool = False, stamp_now: bool = False) -> int:
+    """The replay process: create segment ``shm`` and commit the records of the ``.npy`` file
+    ``records`` (RECORD_DTYPE); returns the exit status.
 
-    Prints ``{"event": "ready"}`` once the segment exists; with ``--go`` waits for a line on
-    stdin before writing. Commits at ``--rate`` records/s (paced on CLOCK_MONOTONIC, in
-    catch-up bursts), ``seq`` set by the segment; ``--stamp-now`` overwrites ``t_ns`` with
-    the commit time; ``--loop`` cycles the records forever. When the records run out it
-    prints ``{"event": "done", "count": n}`` and keeps the segment until stdin closes or
-    SIGTERM.
+    Prints ``{"event": "ready"}`` once the segment exists (declaring ``tick_rate_hz``); with
+    ``go`` waits for a line on stdin before writing. Commits at ``rate_hz`` records/s (paced
+    on CLOCK_MONOTONIC, in catch-up bursts), ``seq`` set by the segment; ``stamp_now``
+    overwrites ``t_ns`` with the commit time; ``loop`` cycles the records forever. When the
+    records run out it prints ``{"event": "done", "count": n}`` and keeps the segment until
+    stdin closes or SIGTERM.
+
+    Raises:
+        ValueError: the file's records are not RECORD_DTYPE.
     """
-    p = argparse.ArgumentParser(prog="python -m server.testing.replay")
-    p.add_argument("--shm", required=True)
-    p.add_argument("--records", required=True, help=".npy file of RECORD_DTYPE records")
-    p.add_argument("--rate", type=float, default=2000.0, help="records per second")
-    p.add_argument("--tick-rate", type=float, default=2000.0, help="declared in the header, Hz")
-    p.add_argument("--capacity", type=int, default=65536)
-    p.add_argument("--go", action="store_true")
-    p.add_argument("--loop", action="store_true")
-    p.add_argument("--stamp-now", action="store_true")
-    args = p.parse_args(argv)
-    data = np.load(args.records)
+    data = np.load(records)
     if data.dtype != RECORD_DTYPE:
-        raise SystemExit(f"{args.records}: dtype does not match RECORD_DTYPE")
+        raise ValueError(f"{records}: dtype does not match RECORD_DTYPE")
     data = np.ascontiguousarray(data)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    seg = StateSegment.create(args.shm, args.tick_rate, capacity=args.capacity)
+    seg = StateSegment.create(shm, tick_rate_hz, capacity=capacity)
     try:
         seg.set_state(WriterState.RUNNING)
         print(json.dumps({"event": "ready", "pid": os.getpid()}), flush=True)
-        if args.go:
+        if go:
             sys.stdin.readline()
         rec = seg.next_record()
         dst = ctypes.addressof(rec)
@@ -71,16 +68,16 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
         t0 = time.monotonic_ns()
         i = 0
         while not stop.is_set():
-            due = int((time.monotonic_ns() - t0) * args.rate / 1e9) + 1
-            if not args.loop:
+            due = int((time.monotonic_ns() - t0) * rate_hz / 1e9) + 1
+            if not loop:
                 due = min(due, n_data)
             while i < due:
                 ctypes.memmove(dst, src + (i % n_data) * size, size)
-                if args.stamp_now:
+                if stamp_now:
                     rec.t_ns = time.monotonic_ns()
                 seg.commit()
                 i += 1
-            if not args.loop and i >= n_data:
+            if not loop and i >= n_data:
                 break
             time.sleep(0.0005)
         print(json.dumps({"event": "done", "count": i}), flush=True)
@@ -98,7 +95,7 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
 
 
 class ReplayWriter:
-    """A replay writer process (see :func:`replay_main`) driven from Python.
+    """A replay writer process (see :func:`run_replay`) driven from Python.
 
     ``with ReplayWriter(name, records, rate=2000.0) as w: w.go(); ...; w.wait_done()``.
     """
@@ -109,7 +106,7 @@ class ReplayWriter:
         self._tmp = tempfile.NamedTemporaryFile(suffix=".npy", delete=False)
         self._tmp.close()
         np.save(self._tmp.name, np.ascontiguousarray(records, dtype=RECORD_DTYPE))
-        argv = [sys.executable, "-m", "server.testing.replay", "--shm", shm,
+        argv = [sys.executable, *REPLAY_COMMAND, "--shm", shm,
                 "--records", self._tmp.name, "--rate", str(rate), "--capacity", str(capacity),
                 "--tick-rate", str(tick_rate)]
         argv += ["--go"] * go + ["--loop"] * loop + ["--stamp-now"] * stamp_now
@@ -160,6 +157,3 @@ class ReplayWriter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(replay_main())

@@ -114,7 +114,9 @@ export const api = {
   control: () => call("GET", "/api/control"),
   takeControl: () => call("POST", "/api/control/take"),
   releaseControl: () => call("POST", "/api/control/release"),
-  runPreset: (name, settings) => call("POST", `/api/presets/${encodeURIComponent(name)}`, settings ? { settings } : {}),
+  // reset: true / false, or null for the backend's default (the simulator resets, an emulated device does not)
+  runPreset: (name, settings, reset = null) =>
+    call("POST", `/api/presets/${encodeURIComponent(name)}`, { ...(settings ? { settings } : {}), ...(reset === null ? {} : { reset }) }),
   /** Any endpoint (recordings, experiments): same headers and error handling. */
   raw: (method, path, body) => call(method, path, body),
 };

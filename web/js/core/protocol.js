@@ -1,6 +1,6 @@
 // The contract with the server that the browser must know by heart: the binary stream-frame
 // header and the signals the stream computes itself.  No imports and no DOM, so that
-// tests/test_web_protocol.py can evaluate this file in node and hold it equal to the
+// tests/web/test_web_protocol.py can evaluate this file in node and hold it equal to the
 // server's definition (server/protocol/frames.py: STREAM_MAGIC, STREAM_HEADER).
 // Layout documented in docs/api.md "Live stream".
 
@@ -32,7 +32,7 @@ export function readHeader(dv) {
   return out;
 }
 
-/** Signals the stream computes per record (server/api/app.py Streamer.DERIVED) that GET
+/** Signals the stream computes per record (server/api/stream.py Streamer.DERIVED) that GET
  * /api/signals does not list: name -> the two record fields it is the difference of.
  * Unit and meaning are taken from the server's description of those fields. */
 export const STREAM_DERIVED = Object.freeze({

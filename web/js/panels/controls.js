@@ -104,7 +104,9 @@ export class Controls {
   async runPreset() {
     const name = this.presetSel.value;
     if (!name) return;
-    const res = await this.run(api.runPreset(name), `preset ${name} started`);
+    const keep = !$("#preset-keep-label").hidden && $("#preset-keep").checked;
+    const res = await this.run(api.runPreset(name, undefined, keep ? false : null),
+      keep ? `preset ${name}: approaching its start` : `preset ${name} started`);
     if (res !== null) this.onPreset(name);
   }
 
@@ -138,6 +140,8 @@ export class Controls {
     $("#h-time").textContent = st.t_s != null ? `${st.t_s.toFixed(1)} s` : "–";
     $("#h-preset").textContent = st.preset ? (typeof st.preset === "string" ? st.preset : st.preset.name) : "–";
     $("#h-fault").textContent = faulted ? fault.names.join(", ") : "none";
+    this.showPhase(st.approach);
+    $("#preset-keep-label").hidden = !st.sim;
     // fault banner
     const banner = $("#fault-banner");
     banner.hidden = !faulted;
@@ -154,5 +158,20 @@ export class Controls {
     $("#btn-enable").hidden = st.enabled !== false;
     $("#btn-disable").hidden = st.enabled === false;
     this.onStatus?.(st);
+  }
+
+  /** The start phase (status.approach): shown while an experiment approaches its start, and
+   * when the approach failed (with its reason); hidden while idle or running. */
+  showPhase(ap) {
+    const el = $("#h-phase");
+    const phase = ap?.phase ?? "idle";
+    const active = !["idle", "run"].includes(phase);
+    el.hidden = !active;
+    el.dataset.phase = phase;
+    if (!active) return;
+    const label = { move: "moving to start", settle: "settling", contact: "seeking contact", force: "force ramp",
+      failed: "FAILED" }[phase] ?? phase;
+    $("#h-phase-name").textContent = ap.error ? `${label}: ${ap.error}` : label;
+    $("#h-phase-progress").value = ap.progress ?? 0;
   }
 }
