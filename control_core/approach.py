@@ -15,9 +15,11 @@ move       1     position control along :class:`Move` (bounded velocity, acceler
                  jerk) from the link's angle to the experiment's start
 settle     2     holding the start until, over a window of ``settle_s``, the RMS error is
                  within ``position_tol_rad`` and the mean velocity within ``velocity_tol_rad_s``
-contact    3     (force experiments whose first force needs contact) position control moving
-                 towards the contact at :meth:`ApproachSettings.contact_speed_rad_s`, until the
-                 spring torque has risen by ``contact_force_Nm``
+contact    3     (force experiments whose first force needs contact; after a settle where the
+                 link is, so that a swinging link's spring torque is not taken for a contact)
+                 position control moving towards the contact at
+                 :meth:`ApproachSettings.contact_speed_rad_s`, until the spring torque has risen
+                 by ``contact_force_Nm``
 force      4     force control, the force reference moved from the measured spring torque to
                  the experiment's first value (rate ``force_rate_Nm_s``; skipped when the
                  spring torque is there already, e.g. zero force in free space), held until within
@@ -231,7 +233,10 @@ class Approach:
         self.changed = True  #: the loop must hand ``reference``/``stack_mode`` to the stack
         self.target = q_rad if start_position_rad is None else float(start_position_rad)
         if self.needs_contact:
-            self._begin_contact(t_s, q_rad, tau_s_Nm)
+            # first brought to rest where it is (a swinging link's spring torque would look
+            # like a contact), then towards the contact
+            self.target = q_rad
+            self._begin_move(t_s, q_rad)
         elif mode == "position" or start_position_rad is not None:
             self._begin_move(t_s, q_rad)
         else:
@@ -296,6 +301,9 @@ class Approach:
                 rms, mean_v = done
                 self._last_rms, self._last_v = rms, mean_v
             if done is not None and rms <= s.position_tol_rad and abs(mean_v) <= s.velocity_tol_rad_s:
+                if self.needs_contact:
+                    self._begin_contact(t_s, q_rad, tau_s_Nm)
+                    return False
                 if self.mode == "position" or abs(tau_s_Nm - self.start_force_Nm) <= s.force_tol_Nm:
                     # at rest at the start with the force already there (e.g. zero force in
                     # free space): the force controller takes over at the experiment's start,

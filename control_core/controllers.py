@@ -195,11 +195,8 @@ class ControlStack:
         if c.nominal != o.nominal:
             return
         self.f_ul, self.f_um, self.f_uf = old.f_ul, old.f_um, old.f_uf
-        self.obs_l, self.obs_m, self.obs_f = old.obs_l, old.obs_m, old.obs_f
-        if c.observer != o.observer:
-            self.obs_l.set_bandwidth(c.observer.g_dob_rad_s)
-            self.obs_m.set_bandwidth(c.observer.g_dob_rad_s)
-            self.obs_f.set_bandwidth(c.observer.g_force_dob_rad_s)
+        for mine, theirs in ((self.obs_l, old.obs_l), (self.obs_m, old.obs_m), (self.obs_f, old.obs_f)):
+            mine.take_state(theirs)  # this stack's own gains (computed off the tick), their estimates
         self._ul_prev, self._um_prev = old._ul_prev, old._um_prev
         self._pending_reinit = old._pending_reinit
 

@@ -21,6 +21,7 @@ over a sample does not have this property: it estimates about 66 % of a ramp at 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -64,6 +65,14 @@ def observer_gain(order: int, g_rad_s: float, dt_s: float) -> np.ndarray:
     return k_s / scale / dt_s
 
 
+@functools.lru_cache(maxsize=256)
+def _gain_tuple(order: int, g_rad_s: float, dt_s: float) -> tuple[float, ...]:
+    """:func:`observer_gain` as a tuple, remembered: a gain computed once (≈ 130 µs of numpy)
+    costs nothing the next time, so switching between known bandwidths inside a 500 µs tick
+    (an approach's quiet DOb, then the experiment's) stays cheap."""
+    return tuple(observer_gain(order, g_rad_s, dt_s).tolist())
+
+
 class PolyDisturbanceObserver:
     """A disturbance observer of ``order`` states (3 = the paper's second-order DOb,
     1 = the conventional zero-order DOb) for one channel ``v̇ = u − δ``.
@@ -84,14 +93,14 @@ class PolyDisturbanceObserver:
         phi, h = observer_matrices(order, dt_s)
         self._phi = tuple(tuple(row) for row in phi.tolist())
         self._h = tuple(h.tolist())
-        self._k = tuple(observer_gain(order, g_rad_s, dt_s).tolist())
+        self._k = _gain_tuple(order, float(g_rad_s), float(dt_s))
         self.estimate = [0.0] * order
         self._v_prev = 0.0
         self._primed = False
 
     def set_bandwidth(self, g_rad_s: float) -> None:
         """Move the error poles to e^(−g·T) (keeps the current estimate)."""
-        self._k = tuple(observer_gain(self.order, g_rad_s, self.dt_s).tolist())
+        self._k = _gain_tuple(self.order, float(g_rad_s), self.dt_s)
         self.g_rad_s = g_rad_s
 
     def reset(self, v_rad_s: float, delta: float = 0.0) -> None:
@@ -99,6 +108,15 @@ class PolyDisturbanceObserver:
         self.estimate = [delta] + [0.0] * (self.order - 1)
         self._v_prev = v_rad_s
         self._primed = True
+
+    def take_state(self, other: PolyDisturbanceObserver) -> None:
+        """Continue from ``other``'s estimate and last velocity (same order and tick; the
+        gains stay this observer's)."""
+        if other.order != self.order or other.dt_s != self.dt_s:
+            raise ValueError("take_state needs an observer of the same order and tick")
+        self.estimate = list(other.estimate)
+        self._v_prev = other._v_prev
+        self._primed = other._primed
 
     def update(self, v_rad_s: float, u_mean_rad_s2: float) -> list[float]:
         """One tick: returns the estimate (δ, δ̇, …) at this tick."""

@@ -136,6 +136,7 @@ class Hub:
             "preset": ({k: v for k, v in st["preset"].items() if k != "scenario"} if st.get("preset") else None),
             "rho_scale": st.get("rho_scale", 1.0),
             "approach": approach_status(st, latest),
+            "simulator": st.get("sim") is not None,
         }
 
     def close(self) -> None:

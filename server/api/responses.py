@@ -140,6 +140,7 @@ class StatusOut(Out):
     preset: PresetRunOut | None
     rho_scale: float
     approach: ApproachOut
+    simulator: bool = Field(..., description="the backend has simulator controls (/api/sim; presets may reset it)")
 
 
 def _state_field(f: Any) -> tuple[Any, Any]:

@@ -86,14 +86,15 @@ def bench_core(*, quick: bool = False) -> dict[str, Any]:
 
 # -- the control loop ---------------------------------------------------------------------
 
-def _reader_process(name: str, stop_after_s: float, rate_hz: float = 100.0) -> None:
-    """Another process reading the ring at ``rate_hz`` (the load of a streaming server)."""
+def _reader_process(name: str, stop_after_s: float, stop: Any = None, rate_hz: float = 100.0) -> None:
+    """Another process reading the ring at ``rate_hz`` (the load of a streaming server), for
+    ``stop_after_s`` at most, or until the event ``stop`` is set."""
     from server.ipc.shm import StateSegment
 
     seg = StateSegment.attach(name)
     seq = seg.write_count - 1  # the newest record written; since() returns later ones
     end = time.monotonic() + stop_after_s
-    while time.monotonic() < end:
+    while time.monotonic() < end and not (stop is not None and stop.is_set()):
         res = seg.since(seq)
         seq = res.last_seq
         time.sleep(1.0 / rate_hz)
@@ -187,7 +188,9 @@ as phase 1 when that is shorter, at least 2 s).
     try:
         client = LoopClient.attach(name, timeout_s=20)
         client.command({"op": "preset", "name": "fig4b"})
-        reader = mp.get_context("spawn").Process(target=_reader_process, args=(name, seconds + 15))
+        ctx = mp.get_context("spawn")
+        reader_stop = ctx.Event()
+        reader = ctx.Process(target=_reader_process, args=(name, seconds + command_s + 15, reader_stop))
         reader.start()
         time.sleep(1.0)  # let the reader attach
         seg = client.seg
@@ -217,6 +220,7 @@ as phase 1 when that is shorter, at least 2 s).
             client.window(1000)
             read_ms.append((time.perf_counter() - t_r) * 1e3)
             time.sleep(0.1)
+        reader_stop.set()  # both phases ran with it
         reader.join(timeout=20)
         out["seconds"] = wall
         out.update(timing.figures())

@@ -135,6 +135,7 @@ class ControlLoop:
         #: how experiments start (control_core.approach); op ``approach`` changes it
         self.approach_settings = ApproachSettings()
         self.stack = self._new_stack(cfg)
+        ControlStack(_holding_config(cfg))  # computes (and remembers) the approach's observer gains now, off the tick
         #: the approach to the next experiment's start (None: none running or pending)
         self._approach: Approach | None = None
         self._on_start: Callable[[], None] | None = None  #: installs the experiment when the approach ends
@@ -350,23 +351,29 @@ class ControlLoop:
         # other start (hardware, or the simulator keeping its state) goes through the approach
         reset = sim is not None and (sim.resets_presets if reset is None else reset)
         approach = not reset and self.approach_settings.enabled
-        stack = self._new_stack(_holding_config(scn.controller) if approach else scn.controller)
-        stack.set_reference(ref, kind=scn.mode, blend=False)
+        # both stacks are built here, off the tick (filters and observer gains cost hundreds
+        # of µs); the tick only hands the state over (take_state) and swaps them in
+        exp_stack = self._new_stack(scn.controller)
+        exp_stack.set_reference(ref, kind=scn.mode, blend=False)
+        hold_stack = self._new_stack(_holding_config(scn.controller)) if approach else None
         plant = sim.make_plant(scn.plant) if sim is not None else None
         staged["config"] = scn.controller
-        return lambda: self._apply_preset(scn, stack, ref, dists, env, sim, plant, reset, approach)
+        return lambda: self._apply_preset(scn, exp_stack, hold_stack, ref, dists, env, sim, plant, reset)
 
-    def _apply_preset(self, scn: Scenario, stack: ControlStack, ref: Reference, dists, env, sim, plant,
-                      reset: bool, approach: bool) -> None:
+    def _apply_preset(self, scn: Scenario, exp_stack: ControlStack, hold_stack: ControlStack | None, ref: Reference,
+                      dists, env, sim, plant, reset: bool) -> None:
         if sim is not None:
             sim.set_plant(plant)
             sim.set_environment(env)
             sim.clear_disturbances()
             if reset:
                 self._sim_reset(sim, scn.q0_rad)
-        if not reset:
+        if reset:
+            self.stack = exp_stack  # a fresh start at rest, as `sealab sim`
+        else:
+            stack = hold_stack or exp_stack
             stack.take_state(self.stack)  # bumpless: the estimates and the torque carry on
-        self.stack = stack
+            self.stack = stack
         self._cancel_approach()
         self._user_config = scn.controller
         self._user_refs[scn.mode] = ref
@@ -374,9 +381,10 @@ class ControlLoop:
                        "reset": reset, "approach": None}
 
         def start() -> None:
+            if self.stack is not exp_stack:  # the experiment's own switching law and gains take over
+                exp_stack.take_state(self.stack)
+                self.stack = exp_stack
             st = self.stack
-            if st.config != scn.controller:
-                st.configure(scn.controller)  # the experiment's own switching law and gains
             st.set_mode(scn.mode)
             st.set_reference(ref, kind=scn.mode)  # blended from where the actuator is, as `sealab sim`
             # a reset simulator starts at rest at the start as `sealab sim` does, and runs its
@@ -391,7 +399,7 @@ class ControlLoop:
             self.preset.update(t0_s=self.t_s, seq0=self.ticks)
             self._status_dirty = True
 
-        if not approach:
+        if hold_stack is None:
             start()
             return
         self.preset["approach"] = {"t0_s": self.t_s, "seq0": self.ticks}

@@ -139,13 +139,17 @@ def test_force_approach_seeks_contact_at_the_contact_speed_then_ramps_the_force(
     s = ApproachSettings()
     n = NominalModel()
     ap = Approach(s, n, "force", 0.0, -0.5, 0.0, start_force_Nm=2.0)
-    assert ap.needs_contact and ap.phase == "contact" and ap.stack_mode == "position"
-    peak_v = max(abs(ap.reference.at(t)[1]) for t in np.arange(0, ap.reference.duration_s, 0.01))
-    assert peak_v <= s.contact_speed_rad_s(n) * (1 + 1e-9)
+    assert ap.needs_contact and ap.phase == "move" and ap.target == -0.5  # at rest where it is, first
     phases = _follow(ap, -0.5, 0.0, ticks=40000, wall_at=0.0)
     assert phases[-1] == "started"
     seen = [p for i, p in enumerate(phases) if i == 0 or phases[i - 1] != p]
-    assert seen == ["contact", "force", "started"]
+    assert seen == ["settle", "contact", "force", "started"]  # a move of length 0 is settled at once
+    # the contact move, once it began: no faster than the contact speed
+    ap2 = Approach(s, n, "force", 0.0, -0.5, 0.0, start_force_Nm=2.0)
+    _follow(ap2, -0.5, 0.0, ticks=int(1.5 * s.settle_s / T))
+    assert ap2.phase == "contact" and ap2.stack_mode == "position"
+    peak_v = max(abs(ap2.reference.at(t)[1]) for t in np.arange(0, ap2.reference.duration_s + 1, 0.01))
+    assert peak_v == pytest.approx(s.contact_speed_rad_s(n), rel=1e-3)
     assert ap.stack_mode == "force" and ap.reference.end == 2.0
     assert ap.target == pytest.approx(0.0)
 
@@ -154,8 +158,8 @@ def test_force_approach_without_contact_fails_after_the_travel() -> None:
     """test that no contact within contact_travel_max_rad fails the approach naming it"""
     s = replace(ApproachSettings(), contact_travel_max_rad=0.2)
     ap = Approach(s, NominalModel(), "force", 0.0, 0.0, 0.0, start_force_Nm=-1.0)
-    assert ap.reference.end == pytest.approx(-0.2)
     phases = _follow(ap, 0.0, 0.0, ticks=40000)
+    assert "contact" in phases
     assert phases[-1] == "failed" and "no contact within 0.200 rad" in ap.error
 
 

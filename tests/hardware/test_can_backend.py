@@ -482,7 +482,8 @@ def test_the_loop_refuses_simulator_commands_on_a_backend_without_them() -> None
         status, msg = seg.wait_applied(v, timeout_s=10)
         assert status == ACK_OK, msg
         st = lp.status()
-        assert st["approach"]["phase"] == "contact" and st["preset"]["t0_s"] is None and st["preset"]["reset"] is False
+        assert st["approach"]["phase"] == "settle" and st["approach"]["needs_contact"] is True  # at rest first
+        assert st["preset"]["t0_s"] is None and st["preset"]["reset"] is False
         assert lp.stack.mode == "position" and dev.describe()["environment"] == before[0]["environment"]
     finally:
         try:

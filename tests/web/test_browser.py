@@ -396,3 +396,35 @@ def test_recording_and_experiment_from_the_panel(server, panel, clean):
     wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(), timeout_s=WAIT_S,
                what="experiment listed as done")
     assert not page.errors, page.errors
+
+
+def test_preset_keeping_the_state_shows_its_approach(server, panel, clean, tmp_path):
+    """test that "keep state" runs a preset from where the link hangs: the health bar shows the
+    approach's phase and progress while the loop brings the link to the start, then hides it
+    when the experiment runs (and a screenshot shows it)"""
+    page = panel
+    assert page.is_visible("#preset-keep-label")  # the simulator: the choice is offered
+    page.check("#preset-keep")
+    page.select_option("#preset-select", "fig4c")
+    page.click("#preset-run")
+    page.wait_for_selector("#h-phase:not([hidden])", timeout=WAIT_MS)
+    seen = set()
+
+    def phase_shown() -> Any:
+        name = page.inner_text("#h-phase-name")
+        seen.add(name)
+        progress = float(page.eval_on_selector("#h-phase-progress", "e => e.value"))
+        return ("moving to start" in name and 0.05 < progress < 1.0) and (name, progress)
+
+    wait_until(phase_shown, timeout_s=WAIT_S, what="the approach's phase and progress shown",
+               describe=lambda: (seen, server.get("/api/status")["approach"]))
+    shot = tmp_path / "approach.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 10_000
+    page.wait_for_selector("#h-phase[hidden][data-phase=run]", state="attached", timeout=WAIT_MS)
+    assert not page.is_visible("#h-phase")
+    st = server.get("/api/status")
+    assert st["approach"]["phase"] == "run" and st["preset"]["name"] == "fig4c" and st["preset"]["reset"] is False
+    assert st["preset"]["t0_s"] is not None and st["preset"]["approach"]["seq0"] < st["preset"]["seq0"]
+    page.uncheck("#preset-keep")
+    assert not page.errors, page.errors

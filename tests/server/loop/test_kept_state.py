@@ -37,7 +37,9 @@ def _engagement_steps(tau: np.ndarray, settings: ApproachSettings = DEFAULTS) ->
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,q_start", [("fig4b", -1.0), ("fig4b", 1.0), ("fig5c", -1.0), ("fig4a", 0.5)])
+# one start each side and the Continuous-SMC (its integral seeded at the start); every preset from
+# five starts: `sealab bench approach` (the kept-state matrix)
+@pytest.mark.parametrize("name,q_start", [("fig4b", -1.0), ("fig5c", 1.0)])
 def test_position_preset_from_a_kept_state_matches_the_reset_simulator(name: str, q_start: float) -> None:
     """test that a position preset started with the link at rest elsewhere (its weight on it)
     approaches the start without a tick at the torque limit, within the torque the move needs,
@@ -74,7 +76,7 @@ def test_force_preset_seeks_the_contact_slowly_then_matches_the_reset_simulator(
     scn = apply_settings(get_preset("fig6a"), settings)
     run_ = run_preset_from("fig6a", -0.5, settings=settings)
     assert run_.fault == 0, run_.fault_reason
-    assert run_.phases() == ["contact", "force"], run_.phases()
+    assert run_.phases() == ["settle", "contact", "force"], run_.phases()
     a = run_.approach
     contact = a[a["phase"] == PHASE_CODES["contact"]]
     v_contact = DEFAULTS.contact_speed_rad_s(scn.controller.nominal)

@@ -141,7 +141,7 @@ export class Controls {
     $("#h-preset").textContent = st.preset ? (typeof st.preset === "string" ? st.preset : st.preset.name) : "–";
     $("#h-fault").textContent = faulted ? fault.names.join(", ") : "none";
     this.showPhase(st.approach);
-    $("#preset-keep-label").hidden = !st.sim;
+    $("#preset-keep-label").hidden = !st.simulator;
     // fault banner
     const banner = $("#fault-banner");
     banner.hidden = !faulted;
