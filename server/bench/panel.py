@@ -1,6 +1,6 @@
 """Panel figures on this machine: sample-to-browser latency, redraw rate, server CPU.
 
-``bench_panel(seconds=...)`` (total timed length, split over the three phases, at least 2 s
+``bench_panel(seconds=...)`` (total timed length, split over the three phases, at least 1 s
 each) starts a real ``sealab serve`` (fig4b preset running) and measures:
 
 1. **server path latency**: a Python WebSocket client subscribed like the panel (same
@@ -224,7 +224,7 @@ def bench_panel(*, seconds: float = 60.0) -> dict[str, Any]:
         raise RuntimeError(f"bench panel needs a browser: {reason}")
     from server.ipc.shm import StateSegment
 
-    phase = max(2.0, float(seconds) / 3)
+    phase = max(1.0, float(seconds) / 3)
     out: dict[str, Any] = {"phase_s": phase}
     with tempfile.TemporaryDirectory(prefix="sealab-bench-panel-") as logs, \
             h.sealab_server(log_dir=Path(logs)) as srv:  # its log and recordings, removed after

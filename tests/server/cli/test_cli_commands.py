@@ -856,7 +856,7 @@ def test_bench_load(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.browser
 def test_bench_panel(tmp_path: Path) -> None:
-    """test that `sealab bench panel --seconds 1` (three 2 s phases) measures stream latency,
+    """test that `sealab bench panel --seconds 1` (three 1 s phases) measures stream latency,
     the browser's redraw and latency, and the server's CPU with two browsers, with targets
     consistent with the figures"""
     from server.testing.browser import chromium_missing
@@ -866,7 +866,7 @@ def test_bench_panel(tmp_path: Path) -> None:
         pytest.skip(reason)
     with leaves_nothing(tmp_prefixes=("sealab-bench-panel-",)):
         fig, proc = _bench(tmp_path, "panel", "--seconds", "1", timeout_s=400)
-    assert fig["phase_s"] == 2.0, str(proc)
+    assert fig["phase_s"] == 1.0, str(proc)
     _num(fig, "ws_frames_per_s", 1, 61, proc)  # the panel asks 60 frames/s
     _num(fig, "ws_records_lost", 0, 20_000, proc)
     _ordered(fig, ["ws_latency_p50_ms", "ws_latency_p95_ms", "ws_latency_max_ms"], 0, 10_000, proc)
@@ -879,7 +879,7 @@ def test_bench_panel(tmp_path: Path) -> None:
     _num(fig, "server_cpu_idle_pct", 0, 200, proc)
     _num(fig, "server_cpu_2_clients_pct", 0, 200, proc)
     assert len(fig["two_clients_redraw_fps"]) == 2 and all(f > 0 for f in fig["two_clients_redraw_fps"]), str(proc)
-    _check_timing(fig, proc, 2.0, prefix="loop_2_clients_")
+    _check_timing(fig, proc, 1.0, prefix="loop_2_clients_")
     assert fig["target_latency_p95_le_50ms"] == (fig["sample_to_browser_p95_ms"] <= 50), str(proc)
     assert fig["target_redraw_ge_30fps"] == (fig["browser_redraw_fps"] >= 30), str(proc)
     assert fig["target_server_cpu_le_30pct"] == (fig["server_cpu_2_clients_pct"] <= 30), str(proc)

@@ -276,21 +276,21 @@ def test_a_reference_starting_outside_the_limits_is_not_approached() -> None:
 @pytest.mark.slow
 def test_first_experiment_over_emulated_can_after_start_is_gentle(tmp_path) -> None:
     """test the issue's report, in real time: `sealab serve --backend can-emulated`, the link
-    left hanging under its weight, then the first POST /api/experiments of fig4b: no tick at
+    left hanging under its weight (started just beside the bottom, so it settles quickly), then the first POST /api/experiments of fig4b: no tick at
     the torque limit, the approach recorded before the experiment, and tracking as on the
     simulator (rms_error 0.24 rad and an 8 N·m step before the approach existed)"""
     from server.recording.mcap_io import load_recording
     from server.testing.waiting import wait_until
     from tests.serve_helpers import serve
 
-    with serve("--no-viser", "--backend", "can-emulated", "--sim-q0-rad", "-0.5", recordings=str(tmp_path)) as (
+    with serve("--no-viser", "--backend", "can-emulated", "--sim-q0-rad", "-1.55", recordings=str(tmp_path)) as (
             _proc, api, _shm, _port):
         # idle: the link falls from where it was and comes to hang under its weight
         wait_until(lambda: abs(api.get("/api/state").json()["q_dot_rad_s"]) < 0.05
-                   and api.get("/api/state").json()["q_rad"] < -0.6, timeout_s=30, what="the link hanging",
+                   and api.get("/api/state").json()["q_rad"] < -1.5, timeout_s=30, what="the link hanging",
                    describe=lambda: api.get("/api/state").json())
         q_hang = api.get("/api/state").json()["q_rad"]
-        r = api.post("/api/experiments", json={"preset": "fig4b", "duration_s": 3, "name": "first"}, timeout=120)
+        r = api.post("/api/experiments", json={"preset": "fig4b", "duration_s": 2, "name": "first"}, timeout=120)
         assert r.status_code == 200, r.text
         run_ = r.json()
         assert run_["state"] == "done", run_["error"]
