@@ -276,9 +276,10 @@ def test_a_reference_starting_outside_the_limits_is_not_approached() -> None:
 @pytest.mark.slow
 def test_first_experiment_over_emulated_can_after_start_is_gentle(tmp_path) -> None:
     """test the issue's report, in real time: `sealab serve --backend can-emulated`, the link
-    left hanging under its weight (started just beside the bottom, so it settles quickly), then the first POST /api/experiments of fig4b: no tick at
-    the torque limit, the approach recorded before the experiment, and tracking as on the
-    simulator (rms_error 0.24 rad and an 8 N·m step before the approach existed)"""
+    left hanging under its weight (started just beside the bottom, so it settles quickly), then
+    the first POST /api/experiments of fig4b: no tick at the torque limit, the approach
+    recorded before the experiment, and tracking as on the simulator (rms_error 0.24 rad and an
+    8 N·m step before the approach existed)"""
     from server.recording.mcap_io import load_recording
     from server.testing.waiting import wait_until
     from tests.serve_helpers import serve
