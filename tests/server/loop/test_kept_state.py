@@ -23,11 +23,13 @@ T = 1.0 / 2000.0
 def approach_torque_bound_Nm(plant: PlantParams, settings: ApproachSettings = DEFAULTS, rho_Nm: float = 0.02) -> float:
     """What holding and moving the link along the approach may take (link side, N·m): gravity
     (weight and link), the move's acceleration torque, both Coulomb frictions, viscous
-    friction at the peak velocity and the switching term; plus a stated 0.15 N·m margin for
-    the encoder-noise torque of the holding controller (its DOb at 150 rad/s)."""
+    friction at the peak velocity and the switching term; plus a stated 0.2 N·m margin for
+    the encoder-noise torque of the holding controller (its DOb at 150 rad/s; observed peaks
+    0.28 N·m in all on the simulator, 0.33 N·m over the emulated bus in real time under
+    coverage)."""
     n = NominalModel()
     return (plant.gravity_Nm + (n.J_m + n.J_l) * settings.a_max_rad_s2 + plant.coulomb_m_Nm + plant.coulomb_l_Nm
-            + (plant.b_l + plant.b_m) * settings.v_max_rad_s + rho_Nm + 0.15)
+            + (plant.b_l + plant.b_m) * settings.v_max_rad_s + rho_Nm + 0.2)
 
 
 def _engagement_steps(tau: np.ndarray, settings: ApproachSettings = DEFAULTS) -> np.ndarray:
