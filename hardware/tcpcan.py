@@ -13,7 +13,9 @@ It is registered as a python-can plugin (entry point ``can.interface`` → ``sea
 127.0.0.1:29536`` uses it like any other interface (``sealab emulated-device --channel
 127.0.0.1:29536 --listen`` is the device at its other end).  Point to point: the listening side
 accepts one peer at a time (a new peer replaces a dropped one); frames sent while no peer is
-connected are lost, as on a bus with no other node.  Only loopback addresses are accepted.
+connected are lost, as on a bus with no other node.  A peer that went is dropped only once
+everything it sent has been read: the last frames of a closing peer (a backend's stop) are
+never lost to a send that found it gone.  Only loopback addresses are accepted.
 A listening end may bind port 0: the system picks a free port (:attr:`TcpCanBus.port`).
 
 CAN-FD frames (``is_fd``, up to 64 bytes, ``bitrate_switch``, ``error_state_indicator``) are
@@ -84,6 +86,7 @@ class TcpCanBus(can.BusABC):
         self._server: socket.socket | None = None
         self._sock: socket.socket | None = None
         self._buf = b""
+        self._peer_gone = False  #: (listening end) a send found the peer gone; its frames are still read
         try:
             if listen:
                 srv = socket.socket(socket.AF_INET6 if ":" in self.host else socket.AF_INET)
@@ -130,9 +133,11 @@ class TcpCanBus(can.BusABC):
     def _drop_peer(self) -> None:
         if self._sock is not None:
             self._sock.close()
-        self._sock, self._buf = None, b""
+        self._sock, self._buf, self._peer_gone = None, b"", False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._peer_gone:
+            return  # a peer that went: the frame is lost, as on a real bus alone
         if self._sock is None:
             self._accept()
             if self._sock is None:
@@ -148,9 +153,12 @@ class TcpCanBus(can.BusABC):
         try:
             self._sock.sendall(frame)
         except OSError as exc:
-            self._drop_peer()
             if not self.listen:
+                self._drop_peer()
                 raise can.CanOperationError(f"sealab-tcp peer lost: {exc}") from exc
+            # the peer is gone, but what it sent before it went is still to be read (a
+            # backend's closing stop among it): the link is dropped once the reads reach its end
+            self._peer_gone = True
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout

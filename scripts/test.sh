@@ -2,12 +2,12 @@
 # Set up everything the tests need, then run the whole suite in a random order on two workers
 # (the seed is printed; SEALAB_TEST_WORKERS=0 runs it in one process, where
 # `-p randomly --randomly-seed=N` repeats an order exactly).  Extra arguments go to pytest.
-#   bash scripts/test.sh                      # everything (≈ 9 min on a 2-core machine)
+#   bash scripts/test.sh                      # everything (≈ 7 min on a 2-core machine)
 #   bash scripts/test.sh --coverage           # everything under coverage, subprocesses included,
 #                                             # the coverage per package printed and held to its
 #                                             # minimums (≈ 20 min, in one process: the 2 kHz
 #                                             # loops run traced)
-#   .venv/bin/python -m pytest -n 2 -m "not browser and not rt and not slow"   # the fast part (≈ 65 s)
+#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 55 s)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test

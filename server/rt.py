@@ -85,39 +85,45 @@ def configure_realtime(
         ValueError: ``priority`` outside the SCHED_FIFO range or ``cpu`` not a CPU of this
             machine (argument errors, not permission errors).
     """
+    global _affinity_before
     warnings: list[str] = []
-    if priority is not None:
-        if not hasattr(os, "sched_setscheduler"):
-            warnings.append("SCHED_FIFO unavailable on this platform")
-        else:
-            lo = os.sched_get_priority_min(os.SCHED_FIFO)
-            hi = os.sched_get_priority_max(os.SCHED_FIFO)
-            if not lo <= priority <= hi:
-                raise ValueError(f"SCHED_FIFO priority must be in [{lo}, {hi}], got {priority}")
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except PermissionError:
-                soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-                warnings.append(
-                    f"SCHED_FIFO priority {priority} not permitted (RLIMIT_RTPRIO={soft}); "
-                    "running SCHED_OTHER: grant CAP_SYS_NICE or an rtprio limit"
-                )
-            except OSError as exc:
-                warnings.append(f"SCHED_FIFO priority {priority} failed: {exc}")
-    if cpu is not None:
-        if not hasattr(os, "sched_setaffinity"):
-            warnings.append("CPU affinity unavailable on this platform")
-        else:
-            n = os.cpu_count() or 1
-            if not 0 <= cpu < n:
-                raise ValueError(f"cpu {cpu} does not exist (CPUs 0..{n - 1})")
-            try:  # the mask may be wider than the one inherited from the parent
-                os.sched_setaffinity(0, {cpu})
-            except OSError as exc:
-                warnings.append(f"pinning to CPU {cpu} failed (outside this process's cpuset?): {exc}")
+    fifo = priority is not None and hasattr(os, "sched_setscheduler")
+    if fifo:  # the arguments are checked before anything is applied
+        lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        if not lo <= priority <= hi:
+            raise ValueError(f"SCHED_FIFO priority must be in [{lo}, {hi}], got {priority}")
+    pin = cpu is not None and hasattr(os, "sched_setaffinity")
+    if pin:
+        n = os.cpu_count() or 1
+        if not 0 <= cpu < n:
+            raise ValueError(f"cpu {cpu} does not exist (CPUs 0..{n - 1})")
     libc = _libc()
     if lock_memory:
+        # before the priority and the CPU: locking faults in every page of the process (~80 ms
+        # for this one), which at SCHED_FIFO on the loop CPU would hold back every other
+        # real-time task there as long (another actuator's loop, the CAN interrupt threads)
         warnings.extend(_lock_memory(libc))
+    if priority is not None and not fifo:
+        warnings.append("SCHED_FIFO unavailable on this platform")
+    elif fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError:
+            soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+            warnings.append(
+                f"SCHED_FIFO priority {priority} not permitted (RLIMIT_RTPRIO={soft}); "
+                "running SCHED_OTHER: grant CAP_SYS_NICE or an rtprio limit"
+            )
+        except OSError as exc:
+            warnings.append(f"SCHED_FIFO priority {priority} failed: {exc}")
+    if cpu is not None and not pin:
+        warnings.append("CPU affinity unavailable on this platform")
+    elif pin:
+        try:  # the mask may be wider than the one inherited from the parent
+            _affinity_before = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {cpu})
+        except OSError as exc:
+            warnings.append(f"pinning to CPU {cpu} failed (outside this process's cpuset?): {exc}")
     if timer_slack_ns is not None and sys.platform.startswith("linux"):
         if libc is None or libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0):
             warnings.append(f"setting timer slack to {timer_slack_ns} ns failed")
@@ -126,6 +132,24 @@ def configure_realtime(
         if w:
             warnings.append(w)
     return warnings
+
+
+_affinity_before: set[int] | None = None
+"""The CPUs this process ran on before :func:`configure_realtime` pinned it (None: not pinned)."""
+
+
+def leave_realtime() -> None:
+    """Back to SCHED_OTHER on the CPUs it had before :func:`configure_realtime`, once its loop
+    has ended: the exit that follows (the interpreter's teardown, unmapping the locked
+    memory) takes ~100 ms, which at SCHED_FIFO on the loop CPU would hold back the other
+    real-time tasks there as long.  Best effort: nothing to undo is not an error."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if _affinity_before:
+            os.sched_setaffinity(0, _affinity_before)
+    except (AttributeError, OSError):  # no such calls here
+        pass
 
 
 def limit_cpu_latency(max_us: int = 0) -> str | None:
@@ -203,6 +227,16 @@ def _lock_memory(libc: ctypes.CDLL | None) -> list[str]:
     return []
 
 
+def collect_and_freeze() -> None:
+    """Full garbage collection, then ``gc.freeze()``: everything alive moves to the permanent
+    generation, which later collections skip.  A process about to run real-time calls it
+    before :func:`configure_realtime`: the full collection of the control process takes about
+    30 ms here, which at SCHED_FIFO on the loop CPU would hold the other real-time tasks there
+    back as long; :class:`LoopGc`'s own collection on entry is then short."""
+    gc.collect()
+    gc.freeze()
+
+
 class LoopGc:
     """Keep the cyclic garbage collector out of the loop's ticks.
 
@@ -225,8 +259,7 @@ class LoopGc:
 
     def __enter__(self) -> LoopGc:
         self._was_enabled = gc.isenabled()
-        gc.collect()
-        gc.freeze()
+        collect_and_freeze()
         gc.disable()
         return self
 

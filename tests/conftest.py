@@ -3,12 +3,43 @@
 from __future__ import annotations
 
 import functools
+import os
 
 import pytest
 
 from control_core.scenario import PRESETS, SimResult, simulate
+from server.settings import ENV_SPIN_US
 
 pytest_plugins = ["tests.coverage_plugin", "tests.leakcheck_plugin"]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The suite's control loops wait for their deadlines without the final busy-wait (100 µs
+    by default, 16 % of a core per loop, ``server.settings.spin_us_default``): the tests assert
+    behaviour, not punctuality (``sealab bench loop`` measures that), and two workers' loops
+    spinning took CPU from each other.  ``SEALAB_SPIN_US`` set by the caller is kept."""
+    os.environ.setdefault(ENV_SPIN_US, "0")
+
+
+def _weight(item: pytest.Item) -> int:
+    """0: a test of an xdist group (a long module fixture), 1: a slow or browser test, 2: the rest."""
+    if item.get_closest_marker("xdist_group"):
+        return 0
+    return 1 if item.get_closest_marker("slow") or item.get_closest_marker("browser") else 2
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On xdist workers, the modules of long tests go first (in the random order pytest-randomly
+    gave, which stays the order within each kind): the workers are handed tests in this order,
+    and a 30 s test handed out last would keep one worker busy while the other has nothing
+    left.  In one process the order stays pytest-randomly's alone."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    weight: dict[str, int] = {}
+    for item in items:
+        module = item.nodeid.split("::", 1)[0]
+        weight[module] = min(weight.get(module, 2), _weight(item))
+    items.sort(key=lambda item: weight[item.nodeid.split("::", 1)[0]])  # stable: the random order kept
 
 
 @functools.cache

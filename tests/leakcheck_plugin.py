@@ -20,6 +20,15 @@ them exist (so a leak can be traced to the test it first appeared after).  At th
 session it waits up to ``SEALAB_LEAKCHECK_GRACE_S`` (default 10 s) for them to go away; any
 left fail the run, each named (segment name, size and writer; process pid and command line;
 the test after which it was first seen), and are then removed so that they do not pile up.
+
+Python's multiprocessing leaves one more kind of file there: the named semaphores of a
+``spawn`` pool (``sem.mp-*``, five per ``ProcessPoolExecutor``).  They are unlinked by their
+maker or its resource tracker; a process group killed with SIGKILL (the resource tracker
+with it) leaves them for good.  A semaphore made during the session that no process maps
+any more at its end is such a leftover: it fails the run too (:func:`orphan_semaphores`).
+A semaphore does not name its maker: a session cannot tell another session's orphan from its
+own, so tests that run a session inside the suite keep away from tests that orphan one (the
+xdist group "leak-check").
 """
 
 from __future__ import annotations
@@ -280,6 +289,69 @@ class Tracker:
                 pass
 
 
+SEMAPHORE_PREFIX = "sem.mp-"
+"""How multiprocessing names its semaphores in /dev/shm (``sem.`` is glibc's, ``mp-`` Python's)."""
+
+
+def mapped_semaphores(pids: list[int] | None = None) -> set[str]:
+    """The names of the multiprocessing semaphores that ``pids`` (every process if None) map."""
+    needle = f"{SHM_DIR.rstrip('/')}/{SEMAPHORE_PREFIX}".encode()
+    if pids is None:
+        pids = [int(e) for e in os.listdir("/proc") if e.isdigit()]
+    mapped: set[str] = set()
+    for pid in pids:
+        for line in (_read(f"/proc/{pid}/maps") or b"").splitlines():
+            at = line.find(needle)
+            if at >= 0:
+                mapped.add(os.path.basename(line[at:].split()[0].decode(errors="replace")))
+    return mapped
+
+
+def group_pids(pgid: int) -> list[int]:
+    """The live processes of process group ``pgid``."""
+    out = []
+    for pid in (int(e) for e in os.listdir("/proc") if e.isdigit()):
+        try:
+            in_group = os.getpgid(pid) == pgid
+        except OSError:
+            continue
+        st = _stat(pid)
+        if in_group and st is not None and st[2] not in (b"Z", b"X"):
+            out.append(pid)
+    return out
+
+
+def orphan_semaphores(since_ns: int) -> list[str]:
+    """The multiprocessing semaphores in /dev/shm made at or after ``since_ns`` (wall clock,
+    ns) that no process maps: their makers are gone without unlinking them.  (``sem_open``
+    maps the file before it gives it its name, so a semaphore in use is always mapped.)"""
+    try:
+        names = [n for n in os.listdir(SHM_DIR) if n.startswith(SEMAPHORE_PREFIX)]
+    except OSError:
+        return []
+    if not names:
+        return []
+    mapped = mapped_semaphores()
+    left = []
+    for name in names:
+        try:
+            made_ns = os.stat(os.path.join(SHM_DIR, name)).st_mtime_ns
+        except OSError:
+            continue
+        if made_ns >= since_ns and name not in mapped:
+            left.append(name)
+    return sorted(left)
+
+
+def remove_semaphores(names: list[str]) -> None:
+    """Unlink these semaphores from /dev/shm (gone already is fine)."""
+    for name in names:
+        try:
+            os.unlink(os.path.join(SHM_DIR, name))
+        except OSError:
+            pass
+
+
 # ---------------------------------------------------------------------- hooks
 
 _tracker: Tracker | None = None
@@ -313,13 +385,18 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         return
     grace_s = float(os.environ.get(GRACE_ENV, DEFAULT_GRACE_S))
     procs, segs = _tracker.wait_gone(grace_s)
-    if not procs and not segs:
+    sems = orphan_semaphores(_tracker.session_start_ns)
+    if not procs and not segs and not sems:
         return
-    _report.append(f"{len(procs) + len(segs)} left behind by this test session (token {_tracker.token}, "
-                   f"after waiting {grace_s:g} s):")
+    _report.append(f"{len(procs) + len(segs) + len(sems)} left behind by this test session "
+                   f"(token {_tracker.token}, after waiting {grace_s:g} s):")
     for thing in sorted(segs, key=lambda s: s.name) + sorted(procs, key=lambda p: p.pid):
         _report.append(f"  {thing.describe()}  [first seen after {_tracker.first_seen.get(thing, '?')}]")
+    for name in sems:
+        _report.append(f"  multiprocessing semaphore {os.path.join(SHM_DIR, name)}, mapped by no process "
+                       "(a pool killed with its resource tracker?)")
     _tracker.remove(procs, segs)
+    remove_semaphores(sems)
     _report.append("(they have now been removed)")
     if session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
         session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -21,11 +21,14 @@ from server.protocol.layout import RECORD_DTYPE
 
 
 class RingCollector:
-    """Collect every record committed to segment ``name`` while the context is open."""
+    """Collect every record committed to segment ``name`` while the context is open, and the
+    ``history`` records committed just before (for a reader started at the same moment, whose
+    first records may be a little older: a stream sends from where its own reader was)."""
 
-    def __init__(self, name: str, poll_s: float = 0.02) -> None:
+    def __init__(self, name: str, poll_s: float = 0.02, history: int = 0) -> None:
         self.name = name
         self.poll_s = poll_s
+        self.history = history
         self.lost = 0  #: records overwritten before they were read (a reader far too slow)
         self._parts: list[np.ndarray] = []
         self._stop = threading.Event()
@@ -35,7 +38,7 @@ class RingCollector:
 
     def __enter__(self) -> RingCollector:
         self._seg = StateSegment.attach(self.name)
-        self._last = self._seg.write_count - 1
+        self._last = max(self._seg.write_count - 1 - self.history, -1)
         self._thread.start()
         return self
 

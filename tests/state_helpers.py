@@ -31,6 +31,24 @@ def ok(resp: Any, what: str = "") -> Any:
     return resp.json() if resp.content else None
 
 
+def live_status(client: Any, url: str = "/api/status", timeout_s: float = 10.0, **request: Any) -> dict[str, Any]:
+    """``GET url`` (the status; ``request``: more arguments of the GET, e.g. headers) once it
+    reports the loop alive (within ``timeout_s`` s).
+
+    ``alive`` is a moment's view (a heartbeat in the last 0.2 s): on a loaded machine a loop
+    held back that long reads "not alive" for an instant though it runs, so a test that needs
+    a live loop waits for it instead of reading once."""
+    seen: list[dict[str, Any]] = []
+
+    def alive() -> dict[str, Any] | None:
+        st = ok(client.get(url, **request), "status")
+        seen[:] = [st]
+        return st if st["alive"] else None
+
+    return wait_until(alive, timeout_s=timeout_s, what="the status shows the loop alive",
+                      describe=lambda: seen[0] if seen else None)
+
+
 def ring_records(seg: Any, seq0: int, n: int, timeout_s: float = 30.0) -> Any:
     """The ``n`` records of segment ``seg`` from seq ``seq0`` on, waiting until they are
     written; asserts they are all there, in order (none overwritten)."""

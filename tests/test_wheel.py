@@ -50,6 +50,7 @@ from server.testing.browser import (
     plot_contents,
 )
 from server.testing.waiting import wait_until
+from tests.web.panel_helpers import QUIET
 
 
 def _missing() -> str | None:
@@ -62,7 +63,9 @@ def _missing() -> str | None:
     return chromium_missing()
 
 
-pytestmark = [pytest.mark.slow, pytest.mark.browser, pytest.mark.timeout(1200),
+#: (one worker runs the module: the wheel and its venv are built once)
+pytestmark = [pytest.mark.xdist_group("wheel"), pytest.mark.slow, pytest.mark.browser,
+              pytest.mark.timeout(1200),
               pytest.mark.skipif(_missing() is not None, reason=_missing() or "")]
 
 BUILD_TIMEOUT_S = 300.0  #: pip wheel (with npm install of uPlot), s
@@ -368,7 +371,7 @@ def test_installed_serve_panel_loads_and_plots_move(installed, serve, tmp_path):
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.on("response", lambda r: responses.append((r.url, r.status)))
         page.on("requestfailed", lambda r: failed.append(f"{r.url}: {r.failure}"))
-        page.goto(serve.url + "/?viser=0")
+        page.goto(serve.url + "/?" + QUIET)
         page.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         wait_until(lambda: page.locator("#preset-select option").count() > 1, timeout_s=WAIT_S, what="presets listed")
         page.select_option("#preset-select", "fig4b")

@@ -80,8 +80,9 @@ class ExperimentRunner:
                 run["progress"] = min(1.0, done / n_total)
                 if done >= n_total:
                     break
-                if not self.hub.alive():
-                    raise RuntimeError("the control process stopped during the experiment")
+                why = self.hub.gone()
+                if why:
+                    raise RuntimeError(f"stopped during the experiment: {why}")
                 time.sleep(0.05)
             if spec.record:
                 # let the recorder drain the last samples before stopping it
@@ -145,8 +146,9 @@ class ExperimentRunner:
             run["state"], run["approach"] = "approaching", ap
             if ap["phase"] == "failed":
                 raise RuntimeError(f"the approach to the start failed: {ap['error']}")
-            if not self.hub.alive():
-                raise RuntimeError("the control process stopped during the approach")
+            why = self.hub.gone()
+            if why:
+                raise RuntimeError(f"stopped during the approach: {why}")
             if time.monotonic() > end:
                 raise RuntimeError(f"the approach did not end within {self.APPROACH_TIMEOUT_S:g} s")
             time.sleep(0.05)

@@ -18,9 +18,15 @@ from fastapi import Depends, HTTPException, Request
 
 from server.api.errors import field_error
 from server.ipc.client import CommandRejected, LoopClient
+from server.ipc.shm import WriterState, pid_alive
 from server.protocol.commands import ACK_INVALID, fault_names
 
-__all__ = ["Hub", "HubDep", "approach_status", "get_hub"]
+__all__ = ["STALL_LIMIT_S", "Hub", "HubDep", "approach_status", "get_hub"]
+
+STALL_LIMIT_S = 2.0
+"""How long the control process may go without a heartbeat before a command or a run counts it
+gone, s.  A loaded machine can hold a live loop back for a few hundred ms (the status shows it
+as not alive meanwhile, after 0.2 s); a process that exited is seen at once by its pid."""
 
 
 def approach_status(loop_status: dict[str, Any], latest: Any) -> dict[str, Any]:
@@ -61,7 +67,19 @@ class Hub:
         return self.client.seg
 
     def alive(self) -> bool:
+        """Whether the control process beat within the last 0.2 s (the status's ``alive``)."""
         return self.client.alive(0.2)
+
+    def gone(self) -> str | None:
+        """Why the control process counts as gone for a command or a run (None while it runs):
+        it exited or stopped (seen at once), or it has not beaten for :data:`STALL_LIMIT_S`."""
+        seg = self.seg
+        if seg.state == WriterState.STOPPED or not pid_alive(seg.writer_pid):
+            return "the control process is not running"
+        age_s = (time.monotonic_ns() - seg.heartbeat_ns) / 1e9
+        if age_s > STALL_LIMIT_S:
+            return f"the control process is not running (no heartbeat for {age_s:.1f} s)"
+        return None
 
     def loop_status(self) -> dict[str, Any]:
         """The loop's published state (configuration, mode, fault, preset, sim)."""
@@ -74,8 +92,9 @@ class Hub:
                 timeout_s: float = 2.0) -> int:
         """Send ``payload`` and wait until applied; map refusals to HTTP errors (the loop's
         ``invalid`` to a 422 at ``loc``, its ``refused`` to a 409)."""
-        if not self.alive():
-            raise HTTPException(503, "the control process is not running")
+        why = self.gone()
+        if why:
+            raise HTTPException(503, why)
         with self._lock:
             try:
                 version = self.client.command(payload, timeout_s=timeout_s)

@@ -140,8 +140,9 @@ class IdentificationRunner(ExperimentRunner):
                 if (status.get("preset") or {}).get("seq0") != seq0:
                     raise RuntimeError("stopped: the identification was replaced or ended (mode, reference, "
                                        "disable or another experiment)")
-                if not self.hub.alive():
-                    raise RuntimeError("the control process stopped during the identification")
+                why = self.hub.gone()
+                if why:
+                    raise RuntimeError(f"stopped during the identification: {why}")
                 time.sleep(0.05)
             run["state"] = "analysing"
             if body.record:

@@ -91,6 +91,25 @@ def start_control_process(shm: str, backend: str, options: Mapping[str, Any] | N
                             start_new_session=True)
 
 
+def loop_running(shm: str) -> bool:
+    """Whether a control process runs on segment ``shm``, for ``sealab serve`` to reattach to
+    it rather than start its own: its pid lives, it did not stop, and it beat within
+    :data:`server.api.hub.STALL_LIMIT_S` (a loop held back for a moment by a loaded machine
+    still runs: a second control process started beside it is refused the segment, or after
+    1 s without a beat replaces it, and two processes then drive one actuator)."""
+    from server.api.hub import STALL_LIMIT_S
+    from server.ipc.shm import StateSegment
+
+    try:
+        existing = StateSegment.attach(shm)
+    except Exception:  # noqa: BLE001 - absent or unreadable: there is none to reattach to
+        return False
+    try:
+        return existing.is_alive(STALL_LIMIT_S)
+    finally:
+        existing.close()
+
+
 def _server_class():
     import contextlib
 
@@ -201,7 +220,6 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
 
     from server.api.app import create_app
     from server.api.hub import Hub
-    from server.ipc.shm import SegmentNotFound, StateSegment
     from server.settings import token as token_from_env
 
     # a SIGTERM during start-up must still stop what was started
@@ -219,12 +237,7 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
         if foxglove:
             live = _bind_foxglove(host, port, foxglove_port, token, cors_origins)
         _remove_stale_segments()
-        try:
-            existing = StateSegment.attach(shm)
-            running = existing.is_alive(0.5)
-            existing.close()
-        except (SegmentNotFound, Exception):  # noqa: BLE001 - absent or unreadable: start our own
-            running = False
+        running = loop_running(shm)
         if running:
             print(f"sealab serve: reattaching to the running control process on {shm!r}", file=sys.stderr)
         else:

@@ -54,7 +54,7 @@ def _realtime(spec: dict[str, Any]) -> dict[str, Any]:
     from server.loop.control import ControlLoop
     from server.testing.kept_state import sim_backend
 
-    seg = StateSegment.create(f"sealab-bench-ident-{os.getpid()}", capacity=2**17)
+    seg = StateSegment.create(f"sealab-bident-{os.getpid()}", capacity=2**17)
     b = sim_backend()
     try:
         b.open()

@@ -168,10 +168,11 @@ as phase 1 when that is shorter, at least 2 s).
 
     from server.bench.cyclictest import combine, run_cyclictest
     from server.ipc.client import LoopClient
+    from server.testing.waiting import stop_process
 
     seconds = float(seconds)
     command_s = min(10.0, max(2.0, seconds))  # phase 2
-    name = f"sealab-bench-{uuid.uuid4().hex[:8]}"
+    name = f"sealab-bloop-{uuid.uuid4().hex[:8]}"  # (a prefix of its own: the tests check what each leaves)
     cpu = (os.cpu_count() or 1) - 1
     ct_runs: list[dict[str, Any]] = []
 
@@ -233,11 +234,7 @@ as phase 1 when that is shorter, at least 2 s).
         })
         client.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
     if not reason:
         reason = cyclictest_half()
     if reason:

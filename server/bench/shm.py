@@ -79,7 +79,7 @@ def bench_shm(*, seconds: float = 3.0) -> dict[str, float]:
     import multiprocessing as mp
 
     results: dict[str, float] = {}
-    name = f"sealab-bench-{os.getpid()}"
+    name = f"sealab-bshm-{os.getpid()}"  # (a prefix of its own: the tests check what each leaves)
     fill = _fill_every_field()
     n_fields = len(RECORD_DTYPE.names) - 1
     seg = StateSegment.create(name, capacity=DEFAULT_RING_CAPACITY)

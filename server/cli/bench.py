@@ -43,6 +43,8 @@ BENCHMARKS: dict[str, Benchmark] = {
     "shm": Benchmark("shm", "bench_shm", "shared memory: record write, window read, command round trip"),
     "approach": Benchmark("approach", "bench_approach", "the safe start: approach time, torque and jerk; the "
                           "kept-state matrix of every preset (not with --quick)", ("quick",)),
+    "start": Benchmark("start", "bench_start", "a control process starting on the CPU of a running one: the "
+                       "running loop's worst lateness meanwhile against the machine's quiet figure", ("quick",)),
     "waiter": Benchmark("waiter", "bench_waiter", "the periodic waiter's wake-up lateness alone",
                         ("seconds", "period_us", "spin_us", "priority", "cpu")),
     "identify": Benchmark("identify", "bench_identify", "the identification experiment: loop time, analysis time "
@@ -82,7 +84,8 @@ def configure(name: str, p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=None, metavar="S",
                    help="duration of the timed runs, s (default: the benchmark's; 60 for loop, recorder, can, "
                         "panel, load, foxglove; 3 for shm; 10 for waiter; the recording's length for export, 600)")
-    p.add_argument("--quick", action="store_true", help="core: skip the sweep; approach: the worst start only")
+    p.add_argument("--quick", action="store_true", help="core: skip the sweep; approach: the worst start only; "
+                   "start: 2 starts, not 5")
     p.add_argument("--clients", type=int, default=None, help="load: streaming WebSocket clients (default 20)")
     p.add_argument("--rps", type=float, default=None, help="load: REST requests per second (default 200)")
     p.add_argument("--rt", action="store_true", help="can: run the measuring loop real-time (SCHED_FIFO)")

@@ -80,9 +80,11 @@ class LoopClient:
         return self.seg.window(n)
 
     def records_since_version(self, version: int, n_max: int | None = None) -> np.ndarray:
-        """Records from the first one that carries command ``version`` (or later) on."""
-        total = self.seg.write_count
-        win = self.seg.window(min(total, self.seg.capacity - 1))
+        """Records from the first one that carries command ``version`` (or later) on, of those
+        the ring still holds.  (Read with :meth:`~server.ipc.shm.StateSegment.since`, which
+        leaves out what the loop overwrites during the copy: a copy of the whole ring is
+        always lapped by a running loop.)"""
+        win = self.seg.since(-1).records
         idx = np.nonzero(win["cmd_version"] >= version)[0]
         if idx.size == 0:
             return win[:0]

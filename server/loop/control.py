@@ -1065,7 +1065,7 @@ def run_process(*, backend: str = "sim", backend_options: Mapping[str, Any] | No
     Raises (before anything starts): BackendInitError / BackendOptionError for the backend,
     ValueError for a bad rate or latency.
     """
-    from server.rt import configure_realtime, default_loop_cpu
+    from server.rt import collect_and_freeze, configure_realtime, default_loop_cpu, leave_realtime
 
     rate = float(rate_hz)
     if not (math.isfinite(rate) and rate > 0):
@@ -1089,6 +1089,7 @@ def run_process(*, backend: str = "sim", backend_options: Mapping[str, Any] | No
         # real-time first: threads a backend starts (e.g. the emulated CAN device) inherit the
         # loop's policy and CPU, so they hand the GIL back and forth on one CPU with it
         if realtime:
+            collect_and_freeze()  # the full collection while not yet real-time (LoopGc)
             for w in configure_realtime(rt_priority, cpu if cpu is not None else default_loop_cpu(),
                                         cpu_latency_us=cpu_latency_us):
                 print(f"sealab control: warning: {w}", file=sys.stderr)
@@ -1098,8 +1099,10 @@ def run_process(*, backend: str = "sim", backend_options: Mapping[str, Any] | No
         loop.run(duration_s=duration_s, stop=lambda: stop_flag["stop"], spin_ns=int(spin_us * 1000))
     finally:
         try:
-            be.close()
+            be.close()  # the backend's safe state first, still real-time
         finally:
+            if realtime:
+                leave_realtime()  # the rest of the exit is no real-time work
             seg.set_state(WriterState.STOPPED)
             seg.close(unlink=True)
     return 0

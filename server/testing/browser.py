@@ -233,7 +233,7 @@ def _segment_name(kind: str) -> str:
 def launch(pw: Any, user_dir: str, **launch: Any) -> Any:
     """A persistent chromium context of playwright ``pw`` on the user data dir ``user_dir``."""
     return pw.chromium.launch_persistent_context(
-        user_dir, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True, viewport=VIEWPORT, **launch)
+        user_dir, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True, **{"viewport": VIEWPORT, **launch})
 
 
 #: the browser :func:`shared_chromium` keeps open: playwright, browser, the thread using them
@@ -264,12 +264,13 @@ def shared_chromium() -> Iterator[None]:
 
 def _between_uses(idle: bool) -> None:
     """Mark playwright's event loop as not running while no page of the shared browser is in
-    use (``idle``), and as running again before the next use.  Playwright's sync API leaves
+    use (``idle``: a use ended, and no other is open around it), and as running again before
+    the next use.  Playwright's sync API leaves
     its loop marked running between its calls, so ``asyncio.run`` (a test of an async client)
     would refuse to start for the rest of the session; inside ``with sync_playwright()`` the
     same holds, which is why a browser started per test never showed it."""
     loop = getattr(_shared.get("cm"), "_loop", None)  # (playwright's context manager keeps it)
-    if loop is None or loop.is_closed():
+    if loop is None or loop.is_closed() or (idle and _shared.get("uses", 0) > 0):
         return
     asyncio._set_running_loop(None if idle else loop)  # what playwright itself does after each call
 
@@ -299,19 +300,26 @@ def chromium(n: int = 1, **launch_args: Any) -> Iterator[Any]:
     """``n`` separate chromium browsers (persistent contexts), each on a fresh temporary user
     data dir; yields the context (or a list of ``n`` contexts when ``n`` > 1).  Inside
     :func:`shared_chromium`, ``n`` fresh contexts of its browser (``launch_args`` are then
-    context options)."""
+    context options); one may be opened inside another.
+
+    A page that ran software WebGL (the 3D view) goes in a context of its own: closed as a
+    tab of another page's context, it stopped that page drawing frames for 2–10 s (no
+    requestAnimationFrame, which a click's stability check waits for); closed with its own
+    context, it does not."""
     browser = _shared_browser()
     if browser is not None:
         ctxs = []
+        _shared["uses"] = _shared.get("uses", 0) + 1  # (a use may be opened inside another)
         try:
             for _ in range(n):
-                ctxs.append(browser.new_context(viewport=VIEWPORT, **launch_args))
+                ctxs.append(browser.new_context(**{"viewport": VIEWPORT, **launch_args}))
             yield ctxs[0] if n == 1 else ctxs
         finally:
             try:
                 for c in ctxs:
                     c.close()
             finally:
+                _shared["uses"] -= 1
                 _between_uses(True)
         return
     from playwright.sync_api import sync_playwright

@@ -228,3 +228,36 @@ def test_tcp_transport_refuses_non_loopback_addresses():
     for bad in ("10.0.0.1:5000", "192.168.1.2:1", "example.org:80", "127.0.0.1", "127.0.0.1:0", 5):
         with pytest.raises(ValueError):
             parse_channel(bad)
+
+
+def test_tcp_transport_keeps_the_last_frame_a_closing_peer_sent():
+    """test that the last frames a connecting end sends before it shuts down reach the listening
+    end, though frames the listener sent it lie unread in its socket (a close with unread data
+    resets the link, and the listener then lost them: a backend's closing stop, so the emulated
+    driver kept its torque until its watchdog tripped)"""
+    import time
+
+    import can
+
+    from hardware.tcpcan import TcpCanBus
+
+    driver = TcpCanBus("127.0.0.1:0", listen=True)
+    try:
+        for round_ in range(3):
+            backend = TcpCanBus(f"127.0.0.1:{driver.port}")
+            first = can.Message(arbitration_id=0x10, data=bytes([round_]), is_extended_id=False)
+            backend.send(first)
+            assert driver.recv(timeout=2.0).data == first.data  # (the driver accepts the new peer)
+            for _ in range(2000):  # feedback the backend never reads
+                driver.send(can.Message(arbitration_id=0x20, data=bytes(8), is_extended_id=False))
+            stop = can.Message(arbitration_id=0x11, data=b"stop", is_extended_id=False)
+            backend.send(stop)
+            backend.shutdown()
+            time.sleep(0.05)  # the reset arrives
+            for _ in range(3):  # the driver's periodic feedback, to a peer now gone
+                driver.send(can.Message(arbitration_id=0x20, data=bytes(8), is_extended_id=False))
+            got = driver.recv(timeout=2.0)
+            assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x11, b"stop"), got
+            assert driver.recv(timeout=0.2) is None  # then the end of that link, no more frames
+    finally:
+        driver.shutdown()

@@ -15,6 +15,7 @@ from server.testing.browser import cmdline
 from server.testing.waiting import wait_until
 from tests.loop_helpers import output_tail, popen_logged, segment_exists, test_segment_name
 from tests.serve_helpers import descendants, free_port, serve, start_serve, stop, wait_ready
+from tests.state_helpers import live_status
 
 
 def _control_pid(shm: str) -> int:
@@ -49,14 +50,14 @@ def test_killed_server_leaves_the_loop_running_and_a_restart_reattaches(tmp_path
             n0 = seg.write_count
             wait_until(lambda: seg.write_count - n0 > 500, timeout_s=10, what="the loop goes on writing",
                        describe=lambda: {"written since the kill": seg.write_count - n0, "alive": seg.is_alive()})
-            assert seg.is_alive()  # the loop did not notice
+            wait_until(seg.is_alive, timeout_s=10, what="the loop alive")  # the loop did not notice
         finally:
             seg.close()
         again = start_serve(shm, port, "--no-viser", recordings=str(tmp_path))
         try:
             api2 = wait_ready(port)
-            st = api2.get("/api/status").json()
-            assert st["alive"] and st["mode"] == "position" and st["preset"]["name"] == "fig4b", st
+            st = live_status(api2)
+            assert st["mode"] == "position" and st["preset"]["name"] == "fig4b", st
             r = api2.patch("/api/params", json={"set": {"position.rho_Nm": 0.03}})
             assert r.status_code == 200, r.text
             assert api2.get("/api/params").json()["values"]["position.rho_Nm"] == 0.03

@@ -10,6 +10,12 @@ from typing import Any
 
 from server.testing.browser import chromium
 
+QUIET = "viser=0&rate=20"
+"""The panel's query for tests: the 3D view hidden (viser renders with software WebGL in
+headless Chromium) and 20 stream frames/s.  At the default 60 frames/s a panel keeps a core
+of this machine busy (Chromium 108 %, measured), at 20 about 60 %: the browser tests of two
+workers then leave the loops and servers they test some CPU."""
+
 
 @contextlib.contextmanager
 def panel_page(url: str, ready_js: str, card: str, timeout_s: float) -> Iterator[Any]:

@@ -26,6 +26,7 @@ from server.testing.browser import (
 )
 from server.testing.waiting import wait_until
 from tests.state_helpers import clean_status, ok
+from tests.web.panel_helpers import QUIET
 
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
@@ -69,7 +70,7 @@ def panel(server):
         page.sockets = []
         page.on("pageerror", lambda e: page.errors.append(str(e)))
         page.on("websocket", lambda ws: page.sockets.append(ws.url))
-        page.goto(server.url + "?viser=0")
+        page.goto(server.url + "?" + QUIET)
         page.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         yield page
 
@@ -217,13 +218,15 @@ def test_waypoints_are_edited_on_the_chart(server, panel, clean):
 
 def test_viser_view_connects(server, panel, clean):
     """test that the panel's Show button loads viser's client in the embedded 3D view and that
-    it opens its websocket.  In a tab of its own: software WebGL may keep a page busy for long
-    on a loaded machine, and the tab is closed (not its Hide button clicked) at the end."""
-    page = panel.context.new_page()
-    sockets: list[str] = []
-    page.on("websocket", lambda ws: sockets.append(ws.url))
-    try:
-        page.goto(server.url + "?viser=0")
+    it opens its websocket.  In a browser context of its own: software WebGL may keep a page
+    busy for long on a loaded machine, the page is closed (not its Hide button clicked) at the
+    end, and closed as a tab of the panel's context it stopped the panel drawing for seconds
+    (the next test's click then waited 30 s for a frame)."""
+    with chromium() as ctx:
+        page = ctx.new_page()
+        sockets: list[str] = []
+        page.on("websocket", lambda ws: sockets.append(ws.url))
+        page.goto(server.url + "?" + QUIET)
         page.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         page.wait_for_selector("#viser[data-state=hidden]", timeout=WAIT_MS)
         page.click("#viser-toggle")
@@ -235,8 +238,6 @@ def test_viser_view_connects(server, panel, clean):
                                 " && document.querySelector('#root').children.length > 0", timeout=VISER_MS)
         wait_until(lambda: [u for u in sockets if "/viser" in u], timeout_s=VISER_MS / 1000,
                    what="the viser client's websocket", describe=lambda: sockets)
-    finally:
-        page.close()
 
 
 def test_panel_screenshot_shows_every_plot(server, panel, clean, tmp_path):
@@ -309,7 +310,7 @@ def test_second_panel_takes_control(server, panel, clean):
     try:
         second.toasts = []
         second.on("console", lambda m: second.toasts.append(m.text) if "toast" in m.text else None)
-        second.goto(server.url + "?viser=0")
+        second.goto(server.url + "?" + QUIET)
         second.wait_for_function("window.__sealab !== undefined", timeout=WAIT_MS)
         second.evaluate("""() => new MutationObserver((ms) => ms.forEach((m) => m.addedNodes.forEach((n) =>
             console.log('toast: ' + n.textContent)))).observe(document.querySelector('#toasts'), {childList: true})""")
@@ -339,7 +340,7 @@ def test_panel_with_token(panel, clean, tmp_path):
         try:
             errors = []
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(srv.url + "?token=sealab-test-token")
+            page.goto(srv.url + "?token=sealab-test-token&rate=20")  # (not QUIET: the 3D view placeholder is checked)
             page.wait_for_selector("#h-stream[data-state=open]", timeout=WAIT_MS)
             page.wait_for_selector("#health[data-state=ok]", timeout=WAIT_MS)
             # a fresh loop: idle, no fault, the link at rest (within the limits: position control may start)

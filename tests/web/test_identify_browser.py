@@ -24,7 +24,8 @@ from tests.state_helpers import ok
 from tests.web.panel_helpers import panel_page
 from tests.web.panel_helpers import wait_js as panel_wait
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow,
+#: (one worker runs the module: its server, page and runs are made once)
+pytestmark = [pytest.mark.xdist_group("identify-browser"), pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
 
 WAIT_S = 40.0

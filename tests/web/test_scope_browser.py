@@ -24,8 +24,10 @@ import pytest
 from server.testing.browser import chromium, chromium_missing, colour_stats, read_png, sealab_server, warm_up
 from server.testing.waiting import wait_until
 from tests.state_helpers import ok
+from tests.web.panel_helpers import QUIET
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow,
+#: (one worker runs the module: its server and page are made once)
+pytestmark = [pytest.mark.xdist_group("scope-browser"), pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
 
 WAIT_S = 30.0
@@ -47,7 +49,7 @@ def page(server):
         pg = ctx.new_page()
         pg.errors = []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
-        pg.goto(server.url + "?viser=0")
+        pg.goto(server.url + "?" + QUIET)
         pg.wait_for_function(f"window.__sealab !== undefined && {SCOPE}.ready && {SCOPE}.fetches > 2",
                              timeout=int(WAIT_S * 1000))
         pg.locator("#scope").scroll_into_view_if_needed()
@@ -148,7 +150,10 @@ def test_paused_for_10_s_while_recording_the_recording_has_every_sample_and_scro
     s = scope(page)
     meta = s["meta"]
     assert meta["samples"] == meta["seq1"] - meta["seq0"] and meta["samples"] >= 400
-    assert seq_paused + 8000 < meta["seq0"] and meta["seq1"] < seq_paused + 12000, (meta, seq_paused)
+    # 4–6 s after the frozen view's right edge (the view's times are seq / 2000 Hz; seq_paused is
+    # newer: the ring's newest when the frozen view's samples were fetched)
+    edge_seq = view["x1"] * 2000
+    assert edge_seq + 8000 <= meta["seq0"] + 1 and meta["seq1"] <= edge_seq + 12000, (meta, view)
     data = page.evaluate(f"Array.from({SCOPE}.data.min.q_true_rad)")
     expect = ring(server, meta["seq0"], meta["seq1"], "q_true_rad")
     assert data == expect["values"]["q_true_rad"]

@@ -34,3 +34,21 @@ def test_uses_of_the_shared_browser_are_separate_and_asyncio_runs_between_them()
         page.goto(page_url)
         assert page.inner_text("p") == "x"
     assert asyncio.run(_answer()) == 42
+
+
+def test_a_use_opened_inside_another_leaves_the_outer_one_working() -> None:
+    """test that a use of chromium() inside another (a test's own context beside a module's
+    panel) ends without breaking the outer use, and asyncio works once both ended (the
+    inner one's end marked playwright's loop idle while the outer page was in use, and
+    playwright's connection closed)"""
+    page_url = "data:text/html,<p>outer</p>"
+    with chromium() as outer:
+        page = outer.new_page()
+        page.goto(page_url)
+        with chromium() as inner:
+            other = inner.new_page()
+            other.goto("data:text/html,<p>inner</p>")
+            assert other.inner_text("p") == "inner"
+        assert page.inner_text("p") == "outer"  # still usable
+        assert page.evaluate("() => new Promise((r) => requestAnimationFrame(() => r(1)))") == 1
+    assert asyncio.run(_answer()) == 42

@@ -15,6 +15,7 @@ import pytest
 from server.api.viser_view import GUI_FOLDER
 from server.testing.browser import chromium, chromium_missing, colour_stats, read_png, sealab_server, warm_up
 from server.testing.waiting import wait_until
+from tests.web.panel_helpers import QUIET
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
@@ -42,6 +43,20 @@ def gui_state(frame) -> dict:
     return frame.evaluate(GUI_JS, GUI_FOLDER)
 
 
+def settled_gui_state(frame) -> dict:
+    """The GUI once two looks 0.3 s apart see it the same (viser's sheet and folder open with
+    transitions: a look in the middle of one sees a box still changing)."""
+    last: dict = {}
+
+    def same() -> dict | None:
+        st = gui_state(frame)
+        before, last["st"] = last.get("st"), st
+        return st if st == before else None
+
+    return wait_until(same, timeout_s=VISER_MS / 1000, interval_s=0.3, what="viser's GUI at rest",
+                      describe=lambda: last.get("st"))
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     with sealab_server(log_dir=tmp_path_factory.mktemp("viser-serve")) as srv:
@@ -54,7 +69,7 @@ def test_the_embedded_3d_view_starts_with_the_gui_collapsed_and_the_actuator_in_
     at most the lower 40 % of the view, and the motor and the weight drawn above it"""
     with chromium() as ctx:
         page = ctx.new_page()
-        page.goto(server.url + "?viser=0")
+        page.goto(server.url + "?" + QUIET)
         page.wait_for_selector("#viser[data-state=hidden]", timeout=VISER_MS)
         page.click("#viser-toggle")
         page.wait_for_selector("#viser[data-state=loaded]", timeout=VISER_MS)
@@ -62,7 +77,7 @@ def test_the_embedded_3d_view_starts_with_the_gui_collapsed_and_the_actuator_in_
                            what="the viser frame", describe=lambda: [f.url for f in page.frames])
         frame.wait_for_function(ROOT_READY, timeout=VISER_MS)
         frame.wait_for_function(f"document.body.innerText.includes({GUI_FOLDER!r})", timeout=VISER_MS)
-        st = gui_state(frame)
+        st = settled_gui_state(frame)
         assert st["width"] < 576, st  # viser's narrow layout: the sheet
         assert st["sliders"] == 0 and st["titles"] == 1 and st["sheet"], st
         x, y, w, h = st["sheet"]
@@ -89,14 +104,16 @@ def test_the_embedded_3d_view_starts_with_the_gui_collapsed_and_the_actuator_in_
 def test_the_3d_view_in_a_tab_starts_with_the_control_panel_minimized(server):
     """test that viser's page at full width shows its floating control panel minimized to its title
     bar (no slider shown), and one click on the bar opens the folder's title"""
-    with chromium() as ctx:
+    # a smaller window than the others' (still wider than viser's 576 px sheet layout): its
+    # software WebGL draws a third of the pixels, and a click waited 30 s for the busy page
+    with chromium(viewport={"width": 1000, "height": 600}) as ctx:
         page = ctx.new_page()
         page.goto(server.url + "viser/")
         page.wait_for_function(ROOT_READY, timeout=VISER_MS)
         page.wait_for_function("document.querySelectorAll('[data-dock-collapsed=true]').length > 0", timeout=VISER_MS)
         st = gui_state(page)
         assert st["width"] > 576 and st["minimized"] >= 1 and st["sliders"] == 0 and st["titles"] == 0, st
-        page.get_by_label("Expand panel").first.click()
+        page.get_by_label("Expand panel").first.click(timeout=VISER_MS)
         page.wait_for_function("document.querySelectorAll('[data-dock-collapsed=true]').length === 0",
                                timeout=VISER_MS)
         wait_until(lambda: gui_state(page)["titles"] == 1, timeout_s=30, what="the folder shown",

@@ -19,7 +19,7 @@ from server.api.hub import Hub
 from server.protocol.layout import RECORD_FIELDS
 from server.testing.waiting import wait_until
 from tests.loop_helpers import control_process
-from tests.state_helpers import ApiRig, api_rig, ok, reset_api_rig, ring_records
+from tests.state_helpers import ApiRig, api_rig, live_status, ok, reset_api_rig, ring_records
 
 HDR = struct.Struct("<4sIIIQQ")
 TICK_RATE_HZ = 2000.0
@@ -86,8 +86,8 @@ def test_status_and_state(api):
     """test that status reports a live idle loop at 2 kHz with plausible timing and state returns
     every record field, fresh and consistent"""
     tc = api.tc
-    st = ok(tc.get("/api/status"))
-    assert st["alive"] is True and st["tick_rate_hz"] == TICK_RATE_HZ and st["backend"] == "sim"
+    st = live_status(tc)
+    assert st["tick_rate_hz"] == TICK_RATE_HZ and st["backend"] == "sim"
     assert st["mode"] == "idle" and st["enabled"] is True and st["fault"] == {"bits": 0, "names": [], "reason": ""}
     tm = st["timing"]
     assert tm["window_s"] == 2.0
@@ -354,6 +354,20 @@ class RawWebSocket:
         return op, payload
 
 
+def unacked_bytes(local_port: int, remote_port: int) -> int | None:
+    """Bytes the kernel holds unacknowledged on the loopback TCP connection from
+    ``local_port`` to ``remote_port`` (``tx_queue`` in /proc/net/tcp), None if it is not open."""
+    with open("/proc/net/tcp") as f:
+        next(f)
+        for line in f:
+            fields = line.split()
+            local, remote, state, queues = fields[1], fields[2], fields[3], fields[4]
+            if (state == "01" and int(local.split(":")[1], 16) == local_port
+                    and int(remote.split(":")[1], 16) == remote_port):
+                return int(queues.split(":")[0], 16)
+    return None
+
+
 @pytest.mark.slow
 def test_slow_stream_client_loses_frames_not_memory(tmp_path):
     """test that a client that stops reading makes the server skip ahead (lost records reported),
@@ -376,25 +390,39 @@ def test_slow_stream_client_loses_frames_not_memory(tmp_path):
         try:
             wait_until(lambda: server.started, timeout_s=30, what="uvicorn started")
             ws = RawWebSocket(port, "/ws/stream")
-            # 64 signals at full rate: ~1 MB/s, more than the socket buffers (≤ 4 MB) hold in 6 s
+            client_port = ws.sock.getsockname()[1]
+            # 64 signals at full rate: ~0.9 MB/s, so the kernel's send buffer (autotuned, up to
+            # tcp_wmem's 4 MB) fills within seconds while the client reads nothing
             names = ["q_rad", "q_true_rad", "theta_rad", "tau_m_Nm", "tau_m_applied_Nm", "d2_hat_rad_s2",
                      "d4_hat_rad_s2", "sigma"] * 8
             ws.send_text(json.dumps({"signals": names, "rate_hz": 60, "buckets_per_s": 2000}))
-            # the scenario, not a synchronisation: read nothing for 6 s of wall time, so that
-            # TCP backpressure stalls the server's sends (for less than the 5 s after which the
-            # server gives a stalled client up)
-            time.sleep(6.0)
-            lost, behind = 0, None
-            t_end = time.monotonic() + 10
+            # the server's sends stall once its unacknowledged bytes stop growing (how long that
+            # takes depends on the buffer sizes the kernel chose and on the server's speed)
+            queued: list[int | None] = []
+
+            def send_stalled() -> bool:
+                queued.append(unacked_bytes(port, client_port))
+                last = queued[-6:]
+                return len(last) == 6 and last[0] is not None and last[0] > 0 and len(set(last)) == 1
+
+            wait_until(send_stalled, timeout_s=30, interval_s=0.1, what="the server's sends stalled",
+                       describe=lambda: f"unacknowledged bytes, last looks: {queued[-6:]}")
+            # the scenario, not a synchronisation: hold the stall 2 s more, longer than the 1 s
+            # backlog the server keeps and shorter than the 5 s after which it gives a stalled
+            # client up
+            time.sleep(2.0)
+            lost, behind, frames = 0, None, 0
+            t_end = time.monotonic() + 20
             while time.monotonic() < t_end and (lost == 0 or behind is None or behind > 2000):
                 op, payload = ws.recv()
                 if op == 2:
                     f = decode(payload, names)
+                    frames += 1
                     lost += f["lost"]
                     behind = client.seg.write_count - f["seq_last"]
-            assert lost > 0  # the server skipped ahead instead of queueing 6 s of data
+            assert lost > 0, f"{frames} frames read, none reported lost records"  # it skipped ahead
             assert behind is not None and behind <= 2000  # and streams near the newest record again
-            assert client.alive()
+            wait_until(client.alive, timeout_s=10, what="the loop alive")  # it still runs
             ws.sock.close()
         finally:
             server.should_exit = True

@@ -108,7 +108,7 @@ def test_every_record_at_full_rate_and_at_100_hz_equals_the_ring(live, fx, tmp_p
     seg, fox = live["seg"], live["fox"]
     ok(live["api"].post("/api/presets/fig4b"), "preset fig4b (the signals move)")
     topics = [RECORD_TOPIC, *(decimated_topic(r) for r in DECIMATED_RATES_HZ)]
-    with RingCollector(seg.name) as ring:
+    with RingCollector(seg.name, history=2000) as ring:  # 1 s: the bridge sends from where its reader was
         for t in topics:
             fx.cmd("subscribe", topic=t)
         w0 = seg.write_count

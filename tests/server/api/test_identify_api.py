@@ -46,7 +46,7 @@ def test_identify_records_fits_and_its_fit_becomes_the_nominal_and_a_profile(rig
     r = tc.post("/api/identify", json={"spec": SHORT, "name": "ident-api"})
     assert r.status_code == 200, r.text
     run = _wait(tc, r.json()["id"])
-    assert run["state"] == "done", run
+    assert run["state"] == "done", (run.get("error"), run)
     fit = run["result"]["fit"]
     assert fit["params"]["k"] == pytest.approx(53.2, rel=0.03)
     frf = tc.get(f"/api/identify/{run['id']}/frf").json()
@@ -143,7 +143,7 @@ def test_a_position_reference_identification_gives_its_closed_loop_and_refuses_u
     r = tc.post("/api/identify", json={"spec": POSITION, "name": "ident-position"})
     assert r.status_code == 200, r.text
     run = _wait(tc, r.json()["id"])
-    assert run["state"] == "done", run
+    assert run["state"] == "done", (run.get("error"), run)
     res = run["result"]
     assert res["fit"] is None and res["fit_reason"]
     assert 5.0 < res["bandwidths_hz"]["position"] < 20.0

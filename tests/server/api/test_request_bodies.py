@@ -34,7 +34,7 @@ from server.api.app import create_app
 from server.api.body_limit import MAX_BODY_BYTES
 from server.api.models import MAX_TEXT_CHARS, MAX_TITLE_CHARS
 from server.testing.waiting import wait_until
-from tests.state_helpers import ApiRig, api_rig, ok, reset_api_rig
+from tests.state_helpers import ApiRig, api_rig, live_status, ok, reset_api_rig
 
 MUTATING = ("post", "put", "patch", "delete")
 #: the bad values, as raw JSON text (json.dumps cannot write the first four)
@@ -259,7 +259,8 @@ def snapshot(rig: ApiRig) -> dict[str, Any]:
     return {
         "loop": {k: v for k, v in st.items() if k not in ("sim", "t_s", "rho_scale", "backend_state")},
         "sim": sim, "params": ok(rig.tc.get("/api/params"))["values"],
-        "status": {k: v for k, v in ok(rig.tc.get("/api/status")).items() if k not in ("timing", "t_s")},
+        # (not "alive": a moment's view of the heartbeat, false for an instant on a loaded machine)
+        "status": {k: v for k, v in ok(rig.tc.get("/api/status")).items() if k not in ("timing", "t_s", "alive")},
         "recordings": sorted(p.name for p in rig.recordings_dir.iterdir()),
         "recording": rig.app.state.recordings.active_name, "runs": len(rig.app.state.experiments.runs),
         "lease": rig.app.state.lease.holder,
@@ -361,7 +362,7 @@ def test_every_field_of_every_body_refuses_non_finite_ill_typed_and_oversized_va
     print("requests per operation:", counts)
     assert not problems, f"{len(problems)} problems:\n" + "\n".join(problems[:40])
     assert all(n >= 7 for n in counts.values()) and sum(counts.values()) > 1000, counts
-    assert ok(tc.get("/api/status"))["alive"]
+    live_status(tc)  # the loop still runs
     allowed = max(20, OVERRUN_FRACTION * (ticks1 - ticks0), 2 * quiet * (ticks1 - ticks0))
     assert overruns1 - overruns0 <= allowed, (
         f"{overruns1 - overruns0} missed deadlines in {ticks1 - ticks0} ticks (quiet: {quiet:.2%} of them)")

@@ -14,7 +14,7 @@ from server.api.hub import Hub
 from server.api.serve import _is_loopback
 from tests.loop_helpers import control_process
 from tests.server.api.test_api import decode
-from tests.state_helpers import clean_status, ok
+from tests.state_helpers import clean_status, live_status, ok
 
 TOKEN = "s3cret-token"
 
@@ -61,8 +61,8 @@ def test_token_required_for_api_and_stream(loop_hub, tmp_path):
             assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", r.request.url
             assert "token" in r.json()["detail"]
         assert loop_hub.seg.read_status()["cmd_version"] == version and loop_hub.seg.fault == 0  # nothing happened
-        assert ok(tc.get("/api/status", headers=bearer))["alive"] is True
-        assert ok(tc.get(f"/api/status?token={TOKEN}"))["alive"] is True
+        assert live_status(tc, headers=bearer)["alive"] is True
+        assert live_status(tc, f"/api/status?token={TOKEN}")["alive"] is True
         assert tc.get("/").status_code == 200  # the panel's files need no token
         with pytest.raises(WebSocketDisconnect) as exc:
             with tc.websocket_connect("/ws/stream") as ws:

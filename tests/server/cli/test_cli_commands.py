@@ -730,7 +730,7 @@ def test_bench_refuses_an_option_its_benchmark_does_not_take(capsys: pytest.Capt
 def test_bench_shm(tmp_path: Path) -> None:
     """test that `sealab bench shm --seconds 1` measures the record write, the window read
     by another process and the command round trip, and leaves no segment"""
-    with leaves_nothing(shm_prefixes=("sealab-bench-",)):
+    with leaves_nothing(shm_prefixes=("sealab-bshm-",)):
         fig, proc = _bench(tmp_path, "shm", "--seconds", "1")
     assert set(fig) == {"commit_us", "record_write_us", "window1000_p50_us", "window1000_p99_us",
                         "window1000_max_us", "wait_applied_after_ack_p50_us", "wait_applied_after_ack_p99_us",
@@ -755,10 +755,28 @@ def test_bench_waiter(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.rt
+def test_bench_start(tmp_path: Path) -> None:
+    """test that `sealab bench start --quick` starts and stops a second control process twice
+    beside a running one, reports the running loop's worst lateness meanwhile and with
+    neither, says each round on stderr and leaves no segment"""
+    with leaves_nothing(shm_prefixes=("sealab-bstart-",)):
+        fig, proc = _bench(tmp_path, "start", "--quick")
+    assert set(fig) == {"starts", "lateness_max_start_ms_median", "lateness_max_start_ms_max",
+                        "lateness_max_stop_ms_median", "lateness_max_stop_ms_max", "lateness_max_quiet_ms_median",
+                        "lateness_max_quiet_ms_max"}, str(proc)
+    assert fig["starts"] == 2, str(proc)
+    for what in ("start", "stop", "quiet"):
+        # a loop's worst wake-up is late by more than nothing and (2 kHz, ring of 32 s) far below 32 s
+        _ordered(fig, [f"lateness_max_{what}_ms_median", f"lateness_max_{what}_ms_max"], 1e-6, 32e3, proc)
+    assert proc.stderr.count("while the second started") == 2, str(proc)
+
+
+@pytest.mark.slow
+@pytest.mark.rt
 def test_bench_loop(tmp_path: Path) -> None:
     """test that `sealab bench loop --seconds 1` measures the control process (lateness,
     compute, command and read latencies) and, where cyclictest may run, the machine's own"""
-    with leaves_nothing(shm_prefixes=("sealab-bench-",)):
+    with leaves_nothing(shm_prefixes=("sealab-bloop-",)):
         fig, proc = _bench(tmp_path, "loop", "--seconds", "1")
     _num(fig, "seconds", 1.0, 30.0, proc)
     _check_timing(fig, proc, fig["seconds"])

@@ -38,6 +38,7 @@ from server.protocol.layout import (
     WriterState,
     record_json_schema,
 )
+from server.testing.waiting import wait_until
 from tests.leakcheck_plugin import test_segment_name
 
 REPO = Path(__file__).resolve().parents[3]
@@ -292,6 +293,27 @@ def test_since_never_returns_torn_records(name: str) -> None:
         _stop(proc)
 
 
+def test_records_since_version_of_a_full_ring_under_a_running_writer(name: str) -> None:
+    """test that LoopClient.records_since_version reads a ring the writer has filled and keeps
+    writing to (it once copied the whole ring, which a running writer always laps: RingOverrun),
+    giving intact, contiguous records up to the newest"""
+    from server.ipc.client import LoopClient
+
+    proc = _start_writer(name, capacity=1024, period_s=0.0)
+    try:
+        with StateSegment.attach(name) as reader:
+            wait_until(lambda: reader.write_count > 3 * 1024, timeout_s=10, what="the ring written round")
+            client = LoopClient(reader)
+            for _ in range(20):
+                before = reader.write_count
+                recs = client.records_since_version(0)
+                assert 0 < len(recs) < 1024 and _consistent(recs), len(recs)
+                assert int(recs["seq"][-1]) >= before - 1
+            assert len(client.records_since_version(1)) == 0  # no record carries command 1
+    finally:
+        _stop(proc)
+
+
 # ---------------------------------------------------------------------- lifecycle
 
 
@@ -348,7 +370,7 @@ def test_killed_writer_detected_within_100ms(name: str) -> None:
     proc = _start_writer(name)
     try:
         with StateSegment.attach(name) as reader:
-            assert reader.is_alive(timeout_s=0.1)
+            wait_until(reader.is_alive, timeout_s=10, what="the writer alive")
             proc.kill()
             t_kill = time.monotonic()
             while reader.is_alive(timeout_s=0.1):
@@ -366,7 +388,7 @@ def test_stalled_writer_detected_by_heartbeat(name: str) -> None:
     proc = _start_writer(name)
     try:
         with StateSegment.attach(name) as reader:
-            assert reader.is_alive(timeout_s=0.1)
+            wait_until(reader.is_alive, timeout_s=10, what="the writer alive")
             proc.send_signal(signal.SIGSTOP)
             time.sleep(0.2)
             assert not reader.is_alive(timeout_s=0.1)
@@ -414,7 +436,8 @@ def test_busy_segment_refused(name: str) -> None:
         with pytest.raises(SegmentBusy, match="live writer"):
             StateSegment.create(name)
         with StateSegment.attach(name) as reader:
-            assert reader.writer_pid == proc.pid and reader.is_alive()
+            assert reader.writer_pid == proc.pid
+            wait_until(reader.is_alive, timeout_s=10, what="the writer alive")
     finally:
         _stop(proc)
 

@@ -46,6 +46,7 @@ from tests.loop_helpers import (
     test_segment_name,
 )
 from tests.serve_helpers import serve, writer_pid
+from tests.state_helpers import live_status
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -335,7 +336,7 @@ def _sealab_control() -> Iterator[Callable[[], str]]:
 def _sealab_serve(recordings: Path) -> Iterator[Callable[[], str]]:
     """`sealab serve` (the serve() helper: it checks the clean-up on exit); yields its output."""
     with serve("--no-viser", recordings=str(recordings)) as (proc, api, _shm, _port):
-        assert api.get("/api/status").json()["alive"] is True
+        live_status(api)
         yield proc.log_path.read_text
 
 
@@ -399,6 +400,11 @@ def test_control_process_helper_uses_the_session_prefix():
 
 # ---------------------------------------------------------------------- the session's leak check
 
+# An inner session's leak check counts every orphaned multiprocessing semaphore made since it
+# started (a semaphore does not name its maker), so it must not run beside a test that orphans
+# one for a moment: these tests, and those that SIGKILL a pool or a Dask worker (test_tune_cli,
+# test_dask), share the xdist group "leak-check", on one worker, one after another.  (Beside
+# each other on two workers, the tidy session reported and removed the leaky one's semaphore.)
 INNER_LEAKY = '''
 import os, subprocess, sys
 from tests.leakcheck_plugin import test_segment_name
@@ -413,8 +419,14 @@ def test_leaks(tmp_path_factory):
                           "print(subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)'], "
                           "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).pid)"],
                          capture_output=True, text=True, check=True)
+    # a spawn pool's semaphore, its maker killed with its resource tracker (SIGKILL to the group)
+    pool = subprocess.run([sys.executable, "-c", "import multiprocessing as mp, os, signal; "
+                           "lock = mp.get_context('spawn').Lock(); print(lock._semlock.name, flush=True); "
+                           "os.killpg(0, signal.SIGKILL)"],
+                          capture_output=True, text=True, start_new_session=True)
+    sem = "sem." + pool.stdout.strip().lstrip("/")
     with open(os.environ["LEAK_NOTE"], "w") as f:
-        f.write(f"{name} {child.pid} {mid.stdout.strip()}")
+        f.write(f"{name} {child.pid} {mid.stdout.strip()} {sem}")
 '''
 
 INNER_CLEAN = '''
@@ -443,18 +455,22 @@ def _run_inner_session(tmp_path: Path, code: str) -> subprocess.CompletedProcess
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("leak-check")  # (see INNER_LEAKY)
 def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path):
-    """test that a session whose test leaves a segment, a child process and an orphaned grandchild
-    fails (exit 1) with each named and traced to the test, and that they are removed afterwards"""
+    """test that a session whose test leaves a segment, a child process, an orphaned grandchild
+    and a semaphore of a killed spawn pool fails (exit 1) with each named (the first three
+    traced to the test), and that they are removed afterwards"""
     out = _run_inner_session(tmp_path, INNER_LEAKY)
     note = (tmp_path / "note").read_text().split() if (tmp_path / "note").exists() else []
     try:
         text = out.stdout + out.stderr
-        assert len(note) == 3, text
-        name, child, grandchild = note[0], int(note[1]), int(note[2])
+        assert len(note) == 4, text
+        name, child, grandchild, sem = note[0], int(note[1]), int(note[2]), note[3]
         assert out.returncode == 1, text
         assert "1 passed" in text and "LEAK CHECK FAILED" in text, text
-        assert "3 left behind by this test session" in text, text
+        assert "4 left behind by this test session" in text, text
+        assert f"multiprocessing semaphore /dev/shm/{sem}, mapped by no process" in text, text
+        assert not os.path.exists(f"/dev/shm/{sem}")
         where = "[first seen after test_inner.py::test_leaks]"
         assert f"shared memory /dev/shm/{name} (0.0 MB)  {where}" in text, text
         assert f"process pid {child}: {sys.executable} -c import time; time.sleep(120)  {where}" in text, text
@@ -462,14 +478,16 @@ def test_leak_check_fails_the_run_naming_each_segment_and_process_left(tmp_path)
         # removed after the report
         assert not segment_exists(name) and not pid_alive(child) and not pid_alive(grandchild)
     finally:
-        if len(note) == 3:
+        if len(note) == 4:
             _unlink(note[0])
-            for pid in note[1:]:
+            _unlink(note[3])
+            for pid in note[1:3]:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(int(pid), signal.SIGKILL)
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("leak-check")  # (see INNER_LEAKY)
 def test_leak_check_passes_a_tidy_session_and_ignores_what_is_not_its_own(tmp_path):
     """test that a session that removes what it made passes, and that another session's segment and
     process (this one's) are not counted as its leaks"""

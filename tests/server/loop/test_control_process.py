@@ -97,7 +97,7 @@ def test_killed_control_process_is_seen_dead_at_once_and_restart_is_clean():
     its heartbeat to age), commands time out, and a new process starts over the stale segment"""
     with control_process() as (proc, client):
         name = client.seg.name
-        assert client.alive()
+        wait_until(client.alive, timeout_s=10, what="the loop alive before the kill")
         os.kill(proc.pid, signal.SIGKILL)
         # an hour of heartbeat allowance: only the writer's pid can tell it is dead
         wait_until(lambda: not client.alive(3600.0), timeout_s=10, what="the killed writer seen dead",
@@ -134,7 +134,7 @@ def test_a_stopped_control_process_is_seen_dead_by_its_heartbeat_and_alive_when_
     """test that a control process that stops running (SIGSTOP, pid still alive) is seen dead once
     its heartbeat is older than the allowance, and alive again when continued"""
     with control_process() as (proc, client):
-        assert client.alive()
+        wait_until(client.alive, timeout_s=10, what="the loop alive before the stop")
         os.kill(proc.pid, signal.SIGSTOP)
         try:
             wait_until(lambda: not client.alive(0.1), timeout_s=10, what="the stopped writer seen dead")

@@ -192,12 +192,72 @@ def test_configure_realtime_without_permission_only_warns() -> None:
         print(json.dumps(configure_realtime(priority=50)))
         """
     )
-    # exactly the three refusals, in order: no FIFO, nothing locked (mlockall of the mapped
-    # pages exceeds a zero limit), no access to the PM QoS device; the timer slack is allowed
+    # exactly the three refusals, in order: nothing locked (mlockall of the mapped pages
+    # exceeds a zero limit), no FIFO, no access to the PM QoS device; the timer slack is allowed
     assert len(got) == 3, got
-    assert "SCHED_FIFO priority 50 not permitted (RLIMIT_RTPRIO=0)" in got[0]
-    assert got[1].startswith("mlockall failed") and "RLIMIT_MEMLOCK=0" in got[1]
+    assert got[0].startswith("mlockall failed") and "RLIMIT_MEMLOCK=0" in got[0]
+    assert "SCHED_FIFO priority 50 not permitted (RLIMIT_RTPRIO=0)" in got[1]
     assert CPU_LATENCY_DEVICE in got[2] and "Permission denied" in got[2]
+
+
+def test_configure_realtime_locks_memory_before_it_takes_the_priority_and_the_cpu() -> None:
+    """test that memory is locked while the process still runs SCHED_OTHER on its own CPUs
+    (locking faults in every page, ~80 ms here: at SCHED_FIFO on the loop CPU it held back
+    the other real-time loops there as long), and then the priority and the CPU are taken"""
+    if not fifo_permitted(10):
+        pytest.skip("SCHED_FIFO is not permitted here: there is no priority to take too early")
+    got = _run_in_child(
+        """
+        import json, os
+        import server.rt as rt
+
+        seen = {}
+        lock = rt._lock_memory
+
+        def observed(libc):  # the real lock, with what the process is when it runs
+            seen.update(policy=os.sched_getscheduler(0), affinity=sorted(os.sched_getaffinity(0)))
+            return lock(libc)
+
+        rt._lock_memory = observed
+        before = sorted(os.sched_getaffinity(0))
+        cpu = max(before)
+        warnings = rt.configure_realtime(priority=10, cpu=cpu)
+        print(json.dumps({"seen": seen, "before": before, "cpu": cpu, "warnings": warnings,
+                          "policy": os.sched_getscheduler(0), "affinity": sorted(os.sched_getaffinity(0))}))
+        """
+    )
+    assert got["seen"] == {"policy": os.SCHED_OTHER, "affinity": got["before"]}, got
+    assert got["policy"] == os.SCHED_FIFO and got["affinity"] == [got["cpu"]], got
+
+
+def test_configure_realtime_refuses_a_bad_cpu_or_priority_with_nothing_applied() -> None:
+    """test that a CPU this machine lacks or a priority out of range raises ValueError before
+    anything changed: no priority taken, no CPU pinned, no memory locked"""
+    got = _run_in_child(
+        """
+        import json, os
+        from server.rt import configure_realtime
+
+        def state():
+            with open("/proc/self/status") as f:
+                locked = next(int(ln.split()[1]) for ln in f if ln.startswith("VmLck:"))
+            return [os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)), locked]
+
+        out = {"before": state()}
+        for name, kw in (("cpu", {"priority": 10, "cpu": (os.cpu_count() or 1) + 7}),
+                         ("priority", {"priority": 1000, "cpu": 0})):
+            try:
+                configure_realtime(**kw)
+                out[name] = "applied"
+            except ValueError as exc:
+                out[name] = str(exc)
+            out[name + " after"] = state()
+        print(json.dumps(out))
+        """
+    )
+    assert "does not exist" in got["cpu"] and "priority must be in" in got["priority"], got
+    assert got["before"][0] == os.SCHED_OTHER and got["before"][2] == 0, got
+    assert got["cpu after"] == got["before"] and got["priority after"] == got["before"], got
 
 
 def _cpu_latency_now() -> int:
@@ -412,3 +472,41 @@ def test_control_process_cpu_latency_option(capsys: pytest.CaptureFixture[str]) 
             parser.parse_args(["control", "--cpu-latency-us", bad])
         assert exited.value.code == 2
         assert "argument --cpu-latency-us: must be an integer >= 0 or 'off'" in capsys.readouterr().err, bad
+
+
+def test_the_control_process_collects_its_garbage_before_and_exits_after_real_time() -> None:
+    """test that `sealab control`'s process does its costly full garbage collection before it
+    takes SCHED_FIFO (at the real-time priority only the few objects made since are left
+    to collect) and leaves SCHED_FIFO and its CPU once its loop ended (its exit took ~100 ms
+    at SCHED_FIFO on the loop CPU: the other loops there waited as long)"""
+    if not fifo_permitted(80):
+        pytest.skip("SCHED_FIFO is not permitted here")
+    from tests.leakcheck_plugin import test_segment_name
+
+    got = _run_in_child(
+        f"""
+        import gc, json, os
+        from server.loop.control import run_process
+
+        full = []  # (policy, objects left to traverse, objects frozen) at each full collection
+        collect = gc.collect
+
+        def observed(*args, **kwargs):
+            if (args[0] if args else kwargs.get("generation", 2)) == 2:
+                full.append((os.sched_getscheduler(0), len(gc.get_objects()), gc.get_freeze_count()))
+            return collect(*args, **kwargs)
+
+        gc.collect = observed
+        cpus = sorted(os.sched_getaffinity(0))
+        rc = run_process(shm={test_segment_name("gc")!r}, duration_s=0.3)
+        print(json.dumps({{"rc": rc, "full": full, "cpus": cpus, "policy_after": os.sched_getscheduler(0),
+                          "cpus_after": sorted(os.sched_getaffinity(0))}}))
+        """
+    )
+    assert got["rc"] == 0, got
+    full = got["full"]
+    assert full and full[0][0] == os.SCHED_OTHER, got  # the whole heap, before real time
+    at_fifo = [f for f in full if f[0] == os.SCHED_FIFO]
+    assert at_fifo, got  # the loop's own (LoopGc) ran real-time...
+    assert all(left < 0.1 * frozen for _, left, frozen in at_fifo), got  # ...with little left to traverse
+    assert got["policy_after"] == os.SCHED_OTHER and got["cpus_after"] == got["cpus"], got

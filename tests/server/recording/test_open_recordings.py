@@ -63,7 +63,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Live:
     with api_rig(base / "recordings") as rig:
         tc = rig.tc
         ok(tc.post("/api/presets/fig4b", json={}))
-        with RingCollector(rig.hub.seg.name) as collected:
+        with RingCollector(rig.hub.seg.name, history=2000) as collected:  # 1 s before the start
             name = ok(tc.post("/api/recordings/start", json={"name": "live open", "notes": "open format"}))["name"]
 
             def samples() -> int:

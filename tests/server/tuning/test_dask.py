@@ -23,6 +23,7 @@ from tests.server.tuning.helpers import SHORT_S, short_spec
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("leak-check")  # a killed worker: see tests/leakcheck_plugin.py
 def test_a_study_on_two_workers_survives_one_killed_mid_study_and_sweep_runs_there(tmp_path):
     """test that `sealab sweep --cluster` gives the local metrics; that a study of 12 trials on
     two Dask workers, one of them killed (SIGKILL) after the third trial, ends with 12

@@ -9,7 +9,7 @@ import re
 import pytest
 
 from server.testing.browser import chromium_missing, sealab_server
-from tests.web.panel_helpers import panel_page, wait_js
+from tests.web.panel_helpers import QUIET, panel_page, wait_js
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing()))]
@@ -22,7 +22,7 @@ def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_pat
     monkeypatch.setenv("SEALAB_STUDIES", str(tmp_path / "studies"))
     monkeypatch.setenv("SEALAB_PROFILES", str(tmp_path / "profiles"))
     with sealab_server(log_dir=tmp_path) as srv:
-        with panel_page(srv.url, "window.__sealab && window.__sealab.tune", "#tune", 30) as pg:
+        with panel_page(srv.url + "?" + QUIET, "window.__sealab && window.__sealab.tune", "#tune", 30) as pg:
             pg.fill("#tune-space", "g_dob=10:5000")
             pg.click("#tune-start")
             wait_js(pg, "document.querySelector('#tune-space-error').textContent.includes('live limits')", 10,

@@ -15,6 +15,7 @@ import pytest
 from server.cli import main
 from server.testing.waiting import wait_until
 from server.tuning.study import Study
+from tests.leakcheck_plugin import group_pids, mapped_semaphores, remove_semaphores
 
 QUESTION = ["fig4b", "--minimize", "rms_error", "--minimize", "hf_torque_rms", "--space", "g_dob=50:1000:log",
             "--space", "rho=0.005:0.1:log", "--constraint", "saturated_fraction<=0", "--duration", "1.5"]
@@ -50,6 +51,7 @@ def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("leak-check")  # its killed pool's semaphores: see tests/leakcheck_plugin.py
 def test_tune_prints_the_front_resumes_after_a_kill_and_saves_a_point_as_a_profile(folders):
     """test that `sealab tune` prints the front table and writes the figure; that a run
     killed with SIGKILL mid-study resumes (`--study NAME`) with its earlier trials unchanged
@@ -66,8 +68,15 @@ def test_tune_prints_the_front_resumes_after_a_kill_and_saves_a_point_as_a_profi
     try:
         wait_until(lambda: len(Study("k").finished_trials()) >= 7, timeout_s=120, what="7 trials done")
     finally:
+        # the pool's semaphores, named while its processes still map them: the resource
+        # tracker that would unlink them goes with the group, and the session's leak check
+        # counts what is left in /dev/shm
+        pool_semaphores = mapped_semaphores(group_pids(proc.pid))
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
+        wait_until(lambda: not group_pids(proc.pid), timeout_s=10, what="the killed tune's processes gone",
+                   describe=lambda: group_pids(proc.pid))
+        remove_semaphores(sorted(pool_semaphores - mapped_semaphores()))
     mid = {t.number: t.values for t in Study("k").finished_trials()}
     assert 7 <= len(mid) < 40 and {n: mid[n] for n in before} == before
     r = _cli("tune", "--study", "k", "--trials", "12", "--jobs", "2", "--json")
