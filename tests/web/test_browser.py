@@ -240,6 +240,56 @@ def test_viser_view_connects(server, panel, clean):
                    what="the viser client's websocket", describe=lambda: sockets)
 
 
+_LAYOUT_JS = """() => {
+  const out = {scrollWidth: document.documentElement.scrollWidth, innerWidth: window.innerWidth,
+               outside: [], widths: {}};
+  for (const c of document.querySelectorAll("canvas")) {
+    const card = c.closest(".card");
+    const r = c.getBoundingClientRect();
+    if (!card || r.width === 0) continue;
+    const k = card.getBoundingClientRect();
+    const id = c.closest("[id]").id;
+    out.widths[id] = Math.round(r.width);
+    if (r.left < k.left - 1 || r.right > k.right + 1) out.outside.push([id, Math.round(r.right), Math.round(k.right)]);
+  }
+  const cards = [...document.querySelectorAll("#layout .card, #layout .plot")]
+    .filter((c) => c.getBoundingClientRect().height > 0);
+  out.overlapping = [];
+  for (const a of cards) for (const b of cards) {
+    if (a === b || a.contains(b) || b.contains(a)) continue;
+    const r = a.getBoundingClientRect(), q = b.getBoundingClientRect();
+    if (r.left < q.right - 1 && q.left < r.right - 1 && r.top < q.bottom - 1 && q.top < r.bottom - 1 && a.id < b.id)
+      out.overlapping.push([a.id || a.className, b.id || b.className]);
+  }
+  return out;
+}"""
+
+
+@pytest.mark.parametrize("width", [VIEWPORT["width"], 1000, 700])
+def test_every_layout_keeps_cards_apart_and_plots_inside_their_cards(server, panel, clean, width):
+    """test that in the three-column layout and in a window narrower (two columns at 1000 px,
+    one column at 700 px) no card or plot overlaps another, every plot stays inside its card
+    and the page is as wide as the window, also after the plots redrew for 2 s (a card sized
+    by its plot grew with it, step after step, while the plot resized to its card; and the
+    plots' column ran over the 3D view and the reference below it)."""
+    page = panel
+    try:
+        page.set_viewport_size({"width": width, "height": 700})
+        first = wait_until(lambda: (s := summary(page)) and all(p["points"] > 10 for p in s["plots"].values()) and s,
+                           timeout_s=WAIT_S, what="plots drawn", describe=lambda: summary(page))
+        before = page.evaluate(_LAYOUT_JS)
+        wait_until(lambda: all(p["lastT"] > first["plots"][k]["lastT"] + 2.0
+                               for k, p in summary(page)["plots"].items()),
+                   timeout_s=WAIT_S, what="every plot advanced by 2 s", describe=lambda: summary(page))
+        after = page.evaluate(_LAYOUT_JS)
+    finally:
+        page.set_viewport_size(VIEWPORT)
+    for seen in (before, after):
+        assert seen["scrollWidth"] <= seen["innerWidth"] and not seen["outside"] and not seen["overlapping"], seen
+    assert after["widths"] == before["widths"], (before, after)
+    assert page.errors == []
+
+
 def test_panel_screenshot_shows_every_plot(server, panel, clean, tmp_path):
     """test that a screenshot of the panel (in tmp_path) shows every plot's area drawn: not
     blank, traces in its signals' colours over most of the width, the link angle moving."""

@@ -388,3 +388,21 @@ def test_the_card_is_driven_by_the_keyboard_alone(server, live):
     keys = page.locator("#scope-keys dl").inner_text()
     assert "switch the active cursor" in keys and "one sample" in keys and "Tab" in keys, keys
     page.keyboard.press("Enter")
+
+
+def test_a_live_card_out_of_sight_fetches_no_view_and_is_live_again_in_sight(server, live):
+    """test that a live card scrolled out of sight asks the server for no view for 1 s of loop
+    time (the ring's seq as the clock) and, scrolled back, fetches and draws views again"""
+    page = live
+    try:
+        page.locator("#recordings").scroll_into_view_if_needed()
+        wait_js(page, f"!{SCOPE}.onScreen && !{SCOPE}.inflight")
+        n = page.evaluate(f"{SCOPE}.fetches")
+        seq = server.get("/api/scope/status")["newest_seq"]
+        wait_until(lambda: server.get("/api/scope/status")["newest_seq"] >= seq + 2000, timeout_s=WAIT_S,
+                   what="1 s of loop time")
+        assert page.evaluate(f"{SCOPE}.fetches") == n, scope(page)
+        assert page.evaluate(f"{SCOPE}.live"), scope(page)  # still live: only not fetching
+    finally:
+        page.locator("#scope").scroll_into_view_if_needed()
+    wait_js(page, f"{SCOPE}.onScreen && {SCOPE}.fetches > {n} + 1")

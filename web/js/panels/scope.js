@@ -286,6 +286,14 @@ export class ScopePanel {
     this.makePlot();
     this.ready = true;
     document.addEventListener("keydown", (e) => this.onKey(e));
+    // live views are fetched while the card is on screen: a card scrolled out of sight (or a
+    // hidden tab) costs neither the server its min/max passes nor the page its redraws
+    this.onScreen = true;
+    new IntersectionObserver((entries) => {
+      const was = this.onScreen;
+      this.onScreen = entries[entries.length - 1].isIntersecting;
+      if (this.onScreen && !was) this.tick();
+    }).observe(this.root);
     this.tick();
     setInterval(() => this.tick(), LIVE_PERIOD_MS);
     this.pollTrigger();   // then again and again: one long poll outstanding (see pollTrigger)
@@ -411,7 +419,7 @@ export class ScopePanel {
   // -- fetching -----------------------------------------------------------------------------------
   tick() {
     if (!this.ready) return;
-    if (this.live && this.source === "ring") this.fetchView(false);
+    if (this.live && this.source === "ring" && this.onScreen && !document.hidden) this.fetchView(false);
   }
 
   /** Fetch the current view (min/max per pixel, or every sample when few). */
