@@ -67,9 +67,10 @@ def fx(live):
 
 
 def _ring_by_seq(seg, seqs: np.ndarray) -> np.ndarray:
-    # back to the oldest seq asked only (a window of the whole ring is lapped by the loop
+    # back to the oldest seq asked, and 1 s (2000 records) more: the loop goes on committing
+    # between the count read and the copy (a window of the whole ring is lapped by the loop
     # whenever it commits a record during the 15 MB copy)
-    win = seg.window(int(seg.write_count) - int(np.min(seqs)) + 1)
+    win = seg.window(int(seg.write_count) - int(np.min(seqs)) + 1 + 2000)
     idx = np.searchsorted(win["seq"], seqs)
     assert np.all(idx < len(win)) and np.array_equal(win["seq"][idx], seqs), "records no longer in the ring"
     return win[idx]
