@@ -28,7 +28,8 @@ from server.testing.waiting import wait_until
 from tests.state_helpers import clean_status, ok
 from tests.web.panel_helpers import QUIET
 
-pytestmark = [pytest.mark.browser,
+#: (one worker runs the module: its server and page are made once, and one panel streams at a time)
+pytestmark = [pytest.mark.xdist_group("panel-browser"), pytest.mark.browser,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
 
 HANG_RAD = -math.pi / 2  #: the link hanging straight down: at rest with zero torque (idle)
@@ -252,6 +253,11 @@ _LAYOUT_JS = """() => {
     out.widths[id] = Math.round(r.width);
     if (r.left < k.left - 1 || r.right > k.right + 1) out.outside.push([id, Math.round(r.right), Math.round(k.right)]);
   }
+  // what reaches beyond the window (the outermost such elements), to say what widened the page
+  const right = (e) => e.getBoundingClientRect().right;
+  out.beyond = [...document.querySelectorAll("body *")]
+    .filter((e) => right(e) > innerWidth + 1 && !(e.parentElement && right(e.parentElement) > innerWidth + 1))
+    .slice(0, 5).map((e) => [e.tagName, e.closest("[id]")?.id, e.className, Math.round(right(e))]);
   const cards = [...document.querySelectorAll("#layout .card, #layout .plot")]
     .filter((c) => c.getBoundingClientRect().height > 0);
   out.overlapping = [];
@@ -270,8 +276,9 @@ def test_every_layout_keeps_cards_apart_and_plots_inside_their_cards(server, pan
     """test that in the three-column layout and in a window narrower (two columns at 1000 px,
     one column at 700 px) no card or plot overlaps another, every plot stays inside its card
     and the page is as wide as the window, also after the plots redrew for 2 s (a card sized
-    by its plot grew with it, step after step, while the plot resized to its card; and the
-    plots' column ran over the 3D view and the reference below it)."""
+    by its plot grew with it, step after step, while the plot resized to its card; the plots'
+    column ran over the 3D view and the reference below it; an experiments table, and the
+    closed list of keys, widened the page)."""
     page = panel
     try:
         page.set_viewport_size({"width": width, "height": 700})
@@ -285,7 +292,8 @@ def test_every_layout_keeps_cards_apart_and_plots_inside_their_cards(server, pan
     finally:
         page.set_viewport_size(VIEWPORT)
     for seen in (before, after):
-        assert seen["scrollWidth"] <= seen["innerWidth"] and not seen["outside"] and not seen["overlapping"], seen
+        assert seen["scrollWidth"] <= seen["innerWidth"] and not seen["outside"] and not seen["overlapping"], (
+            seen["beyond"], seen)
     assert after["widths"] == before["widths"], (before, after)
     assert page.errors == []
 

@@ -17,7 +17,8 @@ from server.testing.browser import chromium, chromium_missing, colour_stats, rea
 from server.testing.waiting import wait_until
 from tests.web.panel_helpers import QUIET
 
-pytestmark = [pytest.mark.browser, pytest.mark.slow,
+#: (one worker runs the module: its server is made once, and one software-WebGL view renders at a time)
+pytestmark = [pytest.mark.xdist_group("viser-browser"), pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=chromium_missing() or "")]
 
 VISER_MS = 90_000  #: viser renders with software WebGL in headless chromium: slow, ms
