@@ -540,6 +540,8 @@ class StateSegment:
             shm = _open_shm(name)
         except FileNotFoundError:
             raise SegmentNotFound(f"no shared memory segment {name!r}") from None
+        except ValueError:  # "cannot mmap an empty file": created, not yet sized (ftruncate)
+            raise SegmentNotFound(f"segment {name!r} is still being created") from None
         try:
             if shm.size < RING_OFFSET:
                 raise LayoutMismatch(f"segment {name!r} is {shm.size} bytes, too small")

@@ -355,6 +355,20 @@ def test_attach_missing_segment_raises(name: str) -> None:
         StateSegment.attach(name)
 
 
+def test_attach_while_the_writer_creates_it_raises_segment_not_found(name: str) -> None:
+    """test that attaching to a segment its writer has opened but not sized yet (an empty file
+    in /dev/shm, between shm_open and ftruncate) raises SegmentNotFound, as a name not there
+    yet does (a reader waiting for the segment goes on waiting), and leaves the file alone"""
+    path = Path("/dev/shm") / name
+    path.write_bytes(b"")
+    try:
+        with pytest.raises(SegmentNotFound, match="still being created"):
+            StateSegment.attach(name)
+        assert path.exists() and path.stat().st_size == 0
+    finally:
+        path.unlink()
+
+
 def test_attach_layout_mismatch_raises(name: str) -> None:
     """test that attaching to a segment written with another layout raises LayoutMismatch."""
     with StateSegment.create(name, capacity=16) as seg:
