@@ -47,8 +47,8 @@ WRONG_TYPES = (("string", '"wrong type"'), ("number", "12345.5"), ("boolean", "t
 #: the loop keeps its timing: while the bad bodies are sent it may miss at most this fraction
 #: of its deadlines, or twice the fraction it misses in a quiet window just before (a machine
 #: loaded by other work makes it miss some anyway: 1.5 % once in CI, with another worker's
-#: tests beside it; a loop held up by each of the thousand-odd requests misses more than one
-#: deadline per request, over 10 % of the ~9 400 ticks; its punctuality is `sealab bench loop`'s)
+#: tests beside it; a loop stalled by the thousand-odd requests misses many more; its
+#: punctuality is measured by `sealab bench loop`)
 OVERRUN_FRACTION = 0.05
 QUIET_WINDOW_S = 2.0
 PLACEHOLDER = "\u2603bad-value\u2603"
