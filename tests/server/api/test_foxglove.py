@@ -33,7 +33,7 @@ from tests.foxglove_helpers import FoxgloveNode
 from tests.loop_helpers import control_process, output_tail, test_segment_name
 from tests.ring_helpers import RingCollector
 from tests.serve_helpers import serve, start_serve, stop, wait_ready
-from tests.state_helpers import clean_status, ok
+from tests.state_helpers import clean_status, ok, ring_records
 
 TOKEN = "fox-s3cret"
 TUNED = {"position.g_smc_rad_s": 200.0, "position.rho_Nm": 0.02}  # the defaults the tests move away from
@@ -67,13 +67,10 @@ def fx(live):
 
 
 def _ring_by_seq(seg, seqs: np.ndarray) -> np.ndarray:
-    # back to the oldest seq asked, and 1 s (2000 records) more: the loop goes on committing
-    # between the count read and the copy (a window of the whole ring is lapped by the loop
-    # whenever it commits a record during the 15 MB copy)
-    win = seg.window(int(seg.write_count) - int(np.min(seqs)) + 1 + 2000)
-    idx = np.searchsorted(win["seq"], seqs)
-    assert np.all(idx < len(win)) and np.array_equal(win["seq"][idx], seqs), "records no longer in the ring"
-    return win[idx]
+    # from the oldest seq asked to the newest only (a window of the whole ring is lapped by the
+    # loop whenever it commits a record during the 15 MB copy)
+    lo, hi = int(np.min(seqs)), int(np.max(seqs))
+    return ring_records(seg, lo, hi - lo + 1)[seqs.astype(np.int64) - lo]
 
 
 def _value(v):
