@@ -23,6 +23,10 @@ from server.protocol.layout import ACK_OK, ACK_SUPERSEDED
 
 __all__ = ["LoopClient", "CommandRejected", "wait_for_segment"]
 
+LAPPED_COPY_RETRIES = 5
+"""How many more copies :meth:`LoopClient.records_since_version` makes of a ring the loop lapped
+whole while it was copied."""
+
 
 class CommandRejected(ValueError):
     """The control loop refused a command; ``status`` is its ack code, ``args[0]`` its message."""
@@ -83,8 +87,14 @@ class LoopClient:
         """Records from the first one that carries command ``version`` (or later) on, of those
         the ring still holds.  (Read with :meth:`~server.ipc.shm.StateSegment.since`, which
         leaves out what the loop overwrites during the copy: a copy of the whole ring is
-        always lapped by a running loop.)"""
+        always lapped by a running loop.)  A copy the loop lapped whole, which takes a reader
+        held off the CPU for as long as the loop needs to write the ring round, is made again,
+        up to :data:`LAPPED_COPY_RETRIES` times."""
         win = self.seg.since(-1).records
+        for _ in range(LAPPED_COPY_RETRIES):
+            if win.size or self.seg.write_count == 0:
+                break
+            win = self.seg.since(-1).records
         idx = np.nonzero(win["cmd_version"] >= version)[0]
         if idx.size == 0:
             return win[:0]

@@ -314,6 +314,40 @@ def test_records_since_version_of_a_full_ring_under_a_running_writer(name: str) 
         _stop(proc)
 
 
+def test_records_since_version_copies_again_a_ring_the_loop_lapped_whole_during_the_copy(name: str) -> None:
+    """test that records_since_version makes its copy again when the writer wrote the ring round while
+    the reader copied it (a reader held off the CPU that long got nothing back once, and failed a CI run)"""
+    from server.ipc.client import LoopClient
+
+    with StateSegment.create(name, capacity=16) as seg:
+        rec = seg.next_record()
+        n = 0
+
+        def write(k: int) -> None:
+            nonlocal n
+            for _ in range(k):
+                _fill(rec, n)
+                seg.commit()
+                n += 1
+
+        write(40)
+        with StateSegment.attach(name) as reader:
+            copy = reader._copy
+            copies: list[tuple[int, int]] = []
+
+            def held_off_during_the_first_copy(first: int, end: int) -> np.ndarray:
+                out = copy(first, end)
+                copies.append((first, end))
+                if len(copies) == 1:
+                    write(16)  # the writer laps the ring before the reader looks at write_count again
+                return out
+
+            reader._copy = held_off_during_the_first_copy  # type: ignore[method-assign]
+            recs = LoopClient(reader).records_since_version(0)
+            assert len(copies) == 2, copies
+            assert list(recs["seq"]) == list(range(41, 56)) and _consistent(recs)
+
+
 # ---------------------------------------------------------------------- lifecycle
 
 
