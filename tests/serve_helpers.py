@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 
@@ -43,6 +45,7 @@ __all__ = ["descendants", "free_port", "serve", "start_serve", "stop", "test_seg
            "writer_pid"]
 
 _started: dict[int, subprocess.Popen] = {}  # port -> the `sealab serve` started on it
+PANEL_AT = re.compile(r"sealab serve: panel at http://\S+?:(\d+)/")
 
 
 def free_port() -> int:
@@ -61,6 +64,21 @@ def start_serve(shm: str, port: int, *extra: str, recordings: str | None = None)
     proc = popen_logged(cmd, f"serve-{shm}-{port}", env=env)
     _started[port] = proc
     return proc
+
+
+def announced_port(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """The web port ``proc``, a ``sealab serve --port 0`` started by :func:`start_serve`, bound:
+    read from the panel's address it prints once the port is bound.  Fails at once if it exits."""
+    path: Path = proc.log_path  # type: ignore[attr-defined]
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = PANEL_AT.search(path.read_text(errors="replace")) if path.exists() else None
+        if found:
+            return int(found.group(1))
+        if proc.poll() is not None:
+            raise AssertionError(f"sealab serve ended before it said its port: {output_tail(proc)}")
+        time.sleep(0.05)
+    raise TimeoutError(f"sealab serve did not say its port in {timeout_s} s: {output_tail(proc)}")
 
 
 def wait_ready(port: int, timeout_s: float = 30.0, token: str | None = None,
@@ -152,13 +170,17 @@ def serve(*extra: str, recordings: str | None = None,
     name, port).  On exit: see the module docstring (nothing may be left ``cleanup_timeout_s``
     after the server stopped)."""
     shm = test_segment_name("serve")
-    port = free_port()
-    proc = start_serve(shm, port, *extra, recordings=recordings)
+    # port 0: serve binds a free port and says which (a port found free here could be taken by
+    # another process before serve binds it)
+    proc = start_serve(shm, 0, *extra, recordings=recordings)
     keep_loop = "--keep-loop" in extra
     loop_pid: int | None = None
     client: httpx.Client | None = None
     body_failed = True
+    port = 0
     try:
+        port = announced_port(proc)
+        _started[port] = _started.pop(0)
         client = wait_ready(port, proc=proc)
         loop_pid = writer_pid(shm)
         yield proc, client, shm, port

@@ -13,8 +13,12 @@ At start it removes the shared-memory segments left by crashed control processes
 writer, see :func:`server.ipc.shm.remove_stale_segments`) and says which; at exit it removes the
 segment of the control process it started if that process died without removing it.
 
-The live Foxglove WebSocket server (:mod:`server.api.foxglove_live`) listens on the same host,
-by default on the web port + 1; its port is bound before anything else starts.
+The web port is bound before anything else starts: a port another process holds is refused
+(:class:`WebPortBusy`) with no control process started, which on hardware would have enabled
+the actuator for nothing.  Port 0 binds a free port; the panel's address printed at start says
+which.  The live Foxglove WebSocket server (:mod:`server.api.foxglove_live`) listens on the
+same host, by default on the web port + 1 (on a free port too when the web port is 0); its port
+is bound next, also before anything starts.
 """
 
 from __future__ import annotations
@@ -31,7 +35,12 @@ from typing import Any
 
 from server.settings import DEFAULT_SHM_NAME, DEFAULT_TICK_RATE_HZ
 
-__all__ = ["control_process_command", "default_foxglove_port", "serve", "start_control_process"]
+__all__ = ["WebPortBusy", "control_process_command", "default_foxglove_port", "serve", "start_control_process"]
+
+
+class WebPortBusy(OSError):
+    """The web port (``--port``) cannot be listened on: another process holds it, or the
+    address is not this machine's.  Raised before anything starts."""
 
 
 def _is_loopback(host: str) -> bool:
@@ -52,8 +61,23 @@ def _free_port(host: str = "127.0.0.1") -> int:
 
 
 def default_foxglove_port(port: int) -> int:
-    """The Foxglove WebSocket port when none is given: the web port + 1 (8001 for 8000)."""
-    return port + 1
+    """The Foxglove WebSocket port when none is given: the web port + 1 (8001 for 8000), or 0
+    (a free port) when the web port is 0."""
+    return port + 1 if port else 0
+
+
+def _bind_web(host: str, port: int) -> socket.socket:
+    """The web server's listening socket on ``host``:``port`` (0: a free port), bound as
+    uvicorn binds it (SO_REUSEADDR; IPv6 for an address with a colon).
+
+    Raises:
+        WebPortBusy: the address cannot be bound (in use, or not an address of this machine).
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        return socket.create_server((host, port), family=family, backlog=2048)
+    except OSError as exc:
+        raise WebPortBusy(f"cannot listen on {host}:{port}: {os.strerror(exc.errno) if exc.errno else exc}") from exc
 
 
 def _bind_foxglove(host: str, port: int, foxglove_port: int | None, token: str | None,
@@ -209,8 +233,11 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
     process it started running on exit.  ``foxglove``: the live Foxglove WebSocket server on
     ``host``:``foxglove_port`` (default :func:`default_foxglove_port`; same token and origins).
 
+    ``port`` 0: a free port (printed with the panel's address).
+
     Raises (before anything starts): BackendInitError, or BackendOptionError naming the bad
-    option; :class:`~server.api.foxglove_live.PortBusy` when ``foxglove_port`` is taken.
+    option; :class:`WebPortBusy` when ``port`` is taken; :class:`~server.api.foxglove_live.PortBusy`
+    when ``foxglove_port`` is taken.
     """
     import uvicorn
 
@@ -225,8 +252,10 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
     # a SIGTERM during start-up must still stop what was started
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: sys.exit(0))
-    proc = view = hub = app = live = None
+    proc = view = hub = app = live = web = None
     try:
+        web = _bind_web(host, port)
+        asked_port, port = port, web.getsockname()[1]
         token = token or token_from_env()
         if not _is_loopback(host) and not token:
             import secrets
@@ -235,7 +264,7 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
             print(f"sealab serve: binding {host} (not loopback): API token required; generated one: {token}",
                   file=sys.stderr)
         if foxglove:
-            live = _bind_foxglove(host, port, foxglove_port, token, cors_origins)
+            live = _bind_foxglove(host, asked_port, foxglove_port, token, cors_origins)
         _remove_stale_segments()
         running = loop_running(shm)
         if running:
@@ -265,8 +294,10 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
             print(f"sealab serve: Foxglove live at ws://{host}:{live.port}/" + (f"?token={token}" if token else "")
                   + "  (Foxglove: Open connection → Foxglove WebSocket)", file=sys.stderr, flush=True)
         server = _server_class()(uvicorn.Config(app, host=host, port=port, log_level="warning"))
-        server.run()
+        server.run(sockets=[web])
     finally:
+        if web is not None:
+            web.close()
         if app is not None:
             _stop_tuning(app)
             _stop_recording(app)

@@ -19,8 +19,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Run :func:`server.api.serve.serve` with the parsed options."""
     from hardware import BackendInitError
     from server.api.foxglove_live import PortBusy
-    from server.api.serve import serve
+    from server.api.serve import WebPortBusy, serve
 
+    if not 0 <= args.port <= 65535:
+        args.parser.error(f"argument --port: {args.port} is not a port (0-65535; 0: a free one)")
     if args.foxglove_port is not None and not 0 <= args.foxglove_port <= 65535:
         args.parser.error(f"argument --foxglove-port: {args.foxglove_port} is not a port (0-65535; 0: a free one)")
 
@@ -33,6 +35,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
                      foxglove_port=args.foxglove_port)
     except BackendInitError as exc:  # bad backend options: refused before anything started
         backend_option_error(args.parser, exc)
+    except WebPortBusy as exc:  # refused before anything started
+        args.parser.error(f"argument --port: {exc} (another sealab serve? choose another port; 0: a free one)")
     except PortBusy as exc:  # refused before anything started
         args.parser.error(f"argument --foxglove-port: {exc} (choose another port, or --no-foxglove)")
     return 0  # pragma: no cover - parser.error exits
@@ -41,7 +45,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def configure(name: str, p: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``sealab serve``."""
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument("--port", type=int, default=8000,
+                   help="port (default 8000; 0: a free one, printed with the panel's address)")
     add_shm_argument(p)
     add_rate_argument(p)
     p.add_argument("--viser-port", type=int, default=None, help="internal port of the 3D view (default: free port)")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -150,6 +152,34 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
         assert records.size > 0
     finally:
         stop(proc)
+
+
+def test_serve_on_a_taken_port_exits_2_naming_it_before_anything_starts(tmp_path):
+    """test that `sealab serve` on a web port another process holds exits 2 naming the port, with
+    no control process started and no segment made (on hardware that start would enable the
+    actuator), and that the tests' serve() (--port 0) reports the port serve bound"""
+    import socket
+
+    shm = test_segment_name("taken")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = taken.getsockname()[1]
+        proc = start_serve(shm, busy, "--no-viser", recordings=str(tmp_path))
+        try:
+            assert proc.wait(timeout=30) == 2, output_tail(proc)
+        finally:
+            stop(proc)
+        log = output_tail(proc)
+        assert f"argument --port: cannot listen on 127.0.0.1:{busy}: Address already in use" in log, log
+        assert "sealab control:" not in log and not segment_exists(shm), log
+    bad = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--port", "70000", "--shm", shm],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "argument --port: 70000 is not a port" in bad.stderr, bad.stderr
+    assert not segment_exists(shm)
+    with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
+        assert f"panel at http://127.0.0.1:{port}/" in output_tail(proc)
+        assert port != 0 and live_status(api)["alive"]
 
 
 def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_torque():
