@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -178,8 +179,11 @@ def test_serve_on_a_taken_port_exits_2_naming_it_before_anything_starts(tmp_path
     assert bad.returncode == 2 and "argument --port: 70000 is not a port" in bad.stderr, bad.stderr
     assert not segment_exists(shm)
     with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
-        assert f"panel at http://127.0.0.1:{port}/" in output_tail(proc)
-        assert port != 0 and live_status(api)["alive"]
+        log = output_tail(proc)
+        assert f"panel at http://127.0.0.1:{port}/" in log and port != 0, log
+        fox = re.search(r"Foxglove live at ws://127\.0\.0\.1:(\d+)/", log)  # --port 0: a free port too, not port 1
+        assert fox and int(fox.group(1)) not in (0, 1, port), log
+        assert live_status(api)["alive"]
 
 
 def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_torque():
