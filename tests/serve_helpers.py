@@ -18,19 +18,17 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 import signal
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 
 from server.ipc.shm import StateSegment, pid_alive
-from server.testing.browser import cmdline
+from server.testing.browser import announced_port, cmdline
 from server.testing.waiting import WaitTimeout, wait_until
 
 from .loop_helpers import (
@@ -45,7 +43,6 @@ __all__ = ["descendants", "free_port", "serve", "start_serve", "stop", "test_seg
            "writer_pid"]
 
 _started: dict[int, subprocess.Popen] = {}  # port -> the `sealab serve` started on it
-PANEL_AT = re.compile(r"sealab serve: panel at http://\S+?:(\d+)/")
 
 
 def free_port() -> int:
@@ -64,21 +61,6 @@ def start_serve(shm: str, port: int, *extra: str, recordings: str | None = None)
     proc = popen_logged(cmd, f"serve-{shm}-{port}", env=env)
     _started[port] = proc
     return proc
-
-
-def announced_port(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
-    """The web port ``proc``, a ``sealab serve --port 0`` started by :func:`start_serve`, bound:
-    read from the panel's address it prints once the port is bound.  Fails at once if it exits."""
-    path: Path = proc.log_path  # type: ignore[attr-defined]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        found = PANEL_AT.search(path.read_text(errors="replace")) if path.exists() else None
-        if found:
-            return int(found.group(1))
-        if proc.poll() is not None:
-            raise AssertionError(f"sealab serve ended before it said its port: {output_tail(proc)}")
-        time.sleep(0.05)
-    raise TimeoutError(f"sealab serve did not say its port in {timeout_s} s: {output_tail(proc)}")
 
 
 def wait_ready(port: int, timeout_s: float = 30.0, token: str | None = None,
@@ -179,7 +161,7 @@ def serve(*extra: str, recordings: str | None = None,
     body_failed = True
     port = 0
     try:
-        port = announced_port(proc)
+        port = announced_port(proc, proc.log_path)  # type: ignore[attr-defined]
         _started[port] = _started.pop(0)
         client = wait_ready(port, proc=proc)
         loop_pid = writer_pid(shm)

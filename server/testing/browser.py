@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import re
 import shutil
 import signal
 import socket
@@ -162,25 +163,54 @@ class Server:
             return ""
 
 
+PANEL_AT = re.compile(r"sealab serve: panel at http://\S+?:(\d+)/")
+"""The line ``sealab serve`` prints once its web port is bound; group 1 is the port."""
+
+
+def announced_port(proc: subprocess.Popen, log_path: Path, timeout_s: float = 30.0) -> int:
+    """The web port a ``sealab serve --port 0`` (``proc``, its output in ``log_path``) bound,
+    read from the panel's address it prints.  (A port found free before the start could be
+    taken by another process before serve binds it: port 0 leaves no such gap.)
+
+    Raises:
+        RuntimeError: ``proc`` exited first (its output in the message).
+        TimeoutError: no address printed in ``timeout_s`` s.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            text = log_path.read_text(errors="replace")
+        except OSError:
+            text = ""
+        found = PANEL_AT.search(text)
+        if found:
+            return int(found.group(1))
+        if proc.poll() is not None:
+            raise RuntimeError(f"sealab serve exited with {proc.returncode} before it said its port:\n{text[-4000:]}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"sealab serve did not say its port in {timeout_s} s:\n{text[-4000:]}")
+        time.sleep(0.05)
+
+
 @contextlib.contextmanager
 def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = None,
                   auth_token: str | None = None) -> Iterator[Server]:
-    """``sealab serve`` on a free port and a fresh shared-memory segment; stopped on exit.
-    ``extra`` goes to the command line; ``auth_token``: send it with the helper's requests."""
-    port = free_port()
+    """``sealab serve`` on a free port (``--port 0``) and a fresh shared-memory segment; stopped
+    on exit.  ``extra`` goes to the command line; ``auth_token``: send it with the helper's requests."""
     shm = _segment_name("web")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="sealab-serve-"))
-    log_path = log_dir / f"serve-{port}.log"
+    log_path = log_dir / f"serve-{shm}.log"
     exe = REPO / ".venv" / "bin" / "sealab"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "server.cli"]
     with open(log_path, "wb") as logf:
-        proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--shm", shm,
+        proc = subprocess.Popen([*cmd, "serve", "--port", "0", "--shm", shm,
                                  "--recordings", str(log_dir / "recordings"), *extra], cwd=REPO,
                                 stdout=logf, stderr=subprocess.STDOUT)
-    srv = Server(proc, port, shm, log_path, auth_token)
+    srv: Server | None = None
     ok = False
     try:
         deadline = time.monotonic() + timeout_s
+        srv = Server(proc, announced_port(proc, log_path, timeout_s), shm, log_path, auth_token)
         while True:
             if proc.poll() is not None:
                 raise RuntimeError(f"sealab serve exited with {proc.returncode}:\n{srv.log()}")
@@ -197,8 +227,9 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
         yield srv
         ok = True
     finally:
-        srv.http.close()
-        pids = set(srv.control_pids) | set(descendants(proc.pid))
+        if srv is not None:
+            srv.http.close()
+        pids = set(srv.control_pids if srv is not None else ()) | set(descendants(proc.pid))
         left: list[str] = []
         if proc.poll() is None:
             proc.terminate()
@@ -219,7 +250,7 @@ def sealab_server(*extra: str, timeout_s: float = 40.0, log_dir: Path | None = N
             _stop_pid(pid)
         if os.path.exists(f"/dev/shm/{shm}") and not any(_alive(p) for p in pids):
             os.unlink(f"/dev/shm/{shm}")
-        if left and ok:  # (an error in the body is the one to report)
+        if left and ok and srv is not None:  # (an error in the body is the one to report)
             raise AssertionError(f"sealab serve stopped by SIGTERM left: {'; '.join(left)}\n{srv.log()}")
 
 
