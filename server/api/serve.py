@@ -23,6 +23,7 @@ is bound next, also before anything starts.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -39,8 +40,12 @@ __all__ = ["WebPortBusy", "control_process_command", "default_foxglove_port", "s
 
 
 class WebPortBusy(OSError):
-    """The web port (``--port``) cannot be listened on: another process holds it, or the
-    address is not this machine's.  Raised before anything starts."""
+    """The web port (``--port``) cannot be listened on: another process holds it (``in_use``),
+    or the address is not this machine's.  Raised before anything starts."""
+
+    def __init__(self, message: str, in_use: bool) -> None:
+        super().__init__(message)
+        self.in_use = in_use
 
 
 def _is_loopback(host: str) -> bool:
@@ -77,7 +82,8 @@ def _bind_web(host: str, port: int) -> socket.socket:
     try:
         return socket.create_server((host, port), family=family, backlog=2048)
     except OSError as exc:
-        raise WebPortBusy(f"cannot listen on {host}:{port}: {os.strerror(exc.errno) if exc.errno else exc}") from exc
+        reason = os.strerror(exc.errno) if exc.errno else str(exc)
+        raise WebPortBusy(f"cannot listen on {host}:{port}: {reason}", in_use=exc.errno == errno.EADDRINUSE) from exc
 
 
 def _bind_foxglove(host: str, port: int, foxglove_port: int | None, token: str | None,

@@ -36,7 +36,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except BackendInitError as exc:  # bad backend options: refused before anything started
         backend_option_error(args.parser, exc)
     except WebPortBusy as exc:  # refused before anything started
-        args.parser.error(f"argument --port: {exc} (another sealab serve? choose another port; 0: a free one)")
+        hint = "another sealab serve? choose another port; 0: a free one" if exc.in_use else "see --host"
+        args.parser.error(f"argument --port: {exc} ({hint})")
     except PortBusy as exc:  # refused before anything started
         args.parser.error(f"argument --foxglove-port: {exc} (choose another port, or --no-foxglove)")
     return 0  # pragma: no cover - parser.error exits

@@ -177,6 +177,10 @@ def test_serve_on_a_taken_port_exits_2_naming_it_before_anything_starts(tmp_path
     bad = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--port", "70000", "--shm", shm],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "argument --port: 70000 is not a port" in bad.stderr, bad.stderr
+    elsewhere = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--host", "192.0.2.1", "--shm", shm],
+                               capture_output=True, text=True, timeout=60)  # TEST-NET-1: no machine's own address
+    assert elsewhere.returncode == 2, elsewhere.stderr
+    assert "cannot listen on 192.0.2.1:8000: Cannot assign requested address (see --host)" in elsewhere.stderr
     assert not segment_exists(shm)
     with serve("--no-viser", recordings=str(tmp_path)) as (proc, api, shm, port):
         log = output_tail(proc)
