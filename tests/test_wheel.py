@@ -42,10 +42,10 @@ import pytest
 from server.settings import CHECKOUT, ENV_SHM_CLEANUP_PREFIX
 from server.testing.browser import (
     VIEWPORT,
+    announced_port,
     chromium,
     chromium_missing,
     descendants,
-    free_port,
     plot_areas,
     plot_contents,
 )
@@ -276,26 +276,31 @@ def _alive(pid: int) -> bool:
 
 
 class _Serve:
-    """The installed ``sealab serve`` on a free port and a fresh segment, from the run folder."""
+    """The installed ``sealab serve`` on a free port (``--port 0``: :meth:`wait_alive` reads the
+    port it bound) and a fresh segment, from the run folder."""
 
     def __init__(self, inst: Installed) -> None:
-        self.port = free_port()
         prefix = os.environ.get(ENV_SHM_CLEANUP_PREFIX) or "sealab-wheeltest-"
         self.shm = f"{prefix}wheel-{uuid.uuid4().hex[:8]}"
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = inst.run_dir.parent / f"serve-{self.port}.log"
+        self.log_path = inst.run_dir.parent / f"serve-{self.shm}.log"
         with open(self.log_path, "wb") as log:
             self.proc = subprocess.Popen(
-                [inst.bin("sealab"), "serve", "--port", str(self.port), "--shm", self.shm,
+                [inst.bin("sealab"), "serve", "--port", "0", "--shm", self.shm,
                  "--recordings", str(inst.run_dir.parent / "recordings")],
                 cwd=inst.run_dir, env=inst.env, stdout=log, stderr=subprocess.STDOUT)
-        self.http = httpx.Client(base_url=self.url, timeout=10.0)
+        self.port, self.url = 0, ""
+        self.http = httpx.Client(timeout=10.0)  # given the server's address by wait_alive
         self.pids: set[int] = set()
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")[-4000:]
 
     def wait_alive(self) -> None:
+        self.port = announced_port(self.proc, self.log_path, WAIT_S)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.http.close()
+        self.http = httpx.Client(base_url=self.url, timeout=10.0)
+
         def alive() -> bool:
             assert self.proc.poll() is None, f"sealab serve exited with {self.proc.returncode}:\n{self.log()}"
             try:
