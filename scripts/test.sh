@@ -2,12 +2,12 @@
 # Set up everything the tests need, then run the whole suite in a random order on two workers
 # (the seed is printed; SEALAB_TEST_WORKERS=0 runs it in one process, where
 # `-p randomly --randomly-seed=N` repeats an order exactly).  Extra arguments go to pytest.
-#   bash scripts/test.sh                      # everything (≈ 6.5–9 min on a 2-core machine)
+#   bash scripts/test.sh                      # everything (≈ 7–7.5 min on a 2-core machine)
 #   bash scripts/test.sh --coverage           # everything under coverage, subprocesses included,
 #                                             # the coverage per package printed and held to its
 #                                             # minimums (≈ 20 min, in one process: the 2 kHz
 #                                             # loops run traced)
-#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 55 s)
+#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 52 s)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test
@@ -18,8 +18,9 @@ unset PYTHONDONTWRITEBYTECODE
 # two worker processes (pytest-xdist): a test mostly waits for a real 2 kHz loop, a server or
 # a browser, so two run in the time of one and a half.  SEALAB_TEST_WORKERS=0 runs the tests
 # in this process, one after another (the random order is then exactly repeatable by its seed)
-# (a module marked xdist_group runs on one worker: its costly module fixture is made once)
-workers=(-n "${SEALAB_TEST_WORKERS:-2}" --dist loadgroup)
+# (a module marked xdist_group runs on one worker: its costly module fixture is made once;
+# the workers are handed tests in the order tests/conftest.py gives, not the biggest group first)
+workers=(-n "${SEALAB_TEST_WORKERS:-2}" --dist loadgroup --no-loadscope-reorder)
 if [ "${1:-}" = "--coverage" ]; then
   shift
   rm -f .coverage .coverage.*

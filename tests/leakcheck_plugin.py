@@ -100,6 +100,14 @@ def log_dir() -> Path:
     return _log_dir
 
 
+def use_log_dir(folder: Path) -> None:
+    """Put the output of the subprocesses started from now on into ``folder`` (made here): a
+    helper process of the session keeps its children's output with its own."""
+    global _log_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    _log_dir = folder
+
+
 def _start_session_env(token: str) -> None:
     os.environ[TOKEN_ENV] = token
     os.environ[CLEANUP_PREFIX_ENV] = f"sealab-t{token}-"

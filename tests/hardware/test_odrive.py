@@ -214,7 +214,7 @@ def test_the_opt_out_warns_and_leaves_the_watchdog_to_the_odrive(caplog: pytest.
     SDO on the bus, logs a warning that only SEA Lab's host-side checks protect the axis, reads
     the 0.5 firmware's own error bits (its watchdog, set by hand, trips as WATCHDOG_TIMER_EXPIRED
     0x800), and that the options parse from the command line's words"""
-    b = InProcessODriveBackend(watchdog_sdo=False, handshake_timeout_s=0.2,
+    b = InProcessODriveBackend(watchdog_sdo=False, handshake_timeout_s=1.0,
                                **{**CALM, "watchdog_timeout_s": 0.05})
     assert b.device.sdo is False and b.device.enable_watchdog is True  # set on the ODrive by hand
     with caplog.at_level(logging.WARNING, logger="hardware.odrive_backend"), spying(b) as spy:

@@ -4,9 +4,9 @@ schema the server advertises): every record at full rate, 100 Hz, transforms, ev
 parameters through the REST rules and the lease, the token and origin rules, and the
 ``sealab serve`` flags.
 
-The stream is checked over 5 s (10 000 records at 2 kHz, each compared with the ring), not
-the issue's 30 s: the same code path runs for every message, and the whole suite must stay
-near 5 minutes; ``sealab bench foxglove`` runs the 60 s figure (0 lost, server CPU, loop).
+The full-rate stream is checked over the issue's 30 s (60 000 records, each compared with
+the ring) in the session's live run (``tests/live_run.py``: made while other tests run);
+``sealab bench foxglove`` runs the 60 s figure (0 lost, server CPU, loop).
 """
 
 from __future__ import annotations
@@ -25,13 +25,13 @@ from fastapi.testclient import TestClient
 
 from server.api.app import create_app
 from server.api.foxglove_live import FoxgloveLive
-from server.api.foxglove_live.bridge import DECIMATED_RATES_HZ, RECORD_TOPIC, decimated_topic
+from server.api.foxglove_live.bridge import DECIMATED_RATES_HZ, RECORD_TOPIC
 from server.api.hub import Hub
 from server.protocol.layout import RECORD_FIELDS
 from server.testing.waiting import wait_until
 from tests.foxglove_helpers import FoxgloveNode
+from tests.live_run import STREAM_S, live_result
 from tests.loop_helpers import control_process, output_tail, test_segment_name
-from tests.ring_helpers import RingCollector
 from tests.serve_helpers import serve, start_serve, stop, wait_ready
 from tests.state_helpers import clean_status, ok, ring_records
 
@@ -94,40 +94,32 @@ def _assert_equal_to_ring(ring_of, decoded: list[dict], offset_ns: int) -> None:
     np.testing.assert_array_equal(log_times, ring["t_ns"].astype(np.int64) + offset_ns)
 
 
-#: how long the full-rate client listens, s (the issue's check: 30 s with no sequence gap)
-STREAM_S = 30.0
-
-
 @pytest.mark.slow
-def test_every_record_at_full_rate_and_at_100_hz_equals_the_ring(live, fx, tmp_path):
+@pytest.mark.live_run
+def test_every_record_at_full_rate_and_at_100_hz_equals_the_ring():
     """test that a Foxglove client gets every 2 kHz record of 30 s with no seq gap (and every
     20th on the 100 Hz channel), each decoding with protobufjs to exactly the shared-memory
-    record (every record collected as the loop commits it: 30 s is most of the ring)."""
-    seg, fox = live["seg"], live["fox"]
-    ok(live["api"].post("/api/presets/fig4b"), "preset fig4b (the signals move)")
-    topics = [RECORD_TOPIC, *(decimated_topic(r) for r in DECIMATED_RATES_HZ)]
-    with RingCollector(seg.name, history=2000) as ring:  # 1 s: the bridge sends from where its reader was
-        for t in topics:
-            fx.cmd("subscribe", topic=t)
-        w0 = seg.write_count
-        window = int(STREAM_S * seg.tick_rate_hz)
-        wait_until(lambda: seg.write_count - w0 >= window, timeout_s=STREAM_S + 30, what=f"{STREAM_S:g} s of records",
-                   describe=lambda: seg.write_count - w0)
-        full = fx.cmd("unsubscribe", topic=RECORD_TOPIC, out=str(tmp_path / "full.jsonl"))
-        decs = {rate: fx.cmd("unsubscribe", topic=decimated_topic(rate), out=str(tmp_path / f"dec{rate}.jsonl"))
-                for rate in DECIMATED_RATES_HZ}
-    assert ring.lost == 0
+    record (every record collected as the loop commits it: 30 s is most of the ring).  The
+    stream is the session's live run (tests/live_run.py): fig4b, recorded meanwhile."""
+    run = live_result()
+    fox = run.fox
+    if fox["skipped"]:
+        pytest.skip(fox["skipped"])
+    window = fox["window"]
+    assert window == int(STREAM_S * fox["tick_rate_hz"]) and run.lost == 0
+    full = fox["full"]
     assert full["count"] >= 0.9 * window and full["irregular_steps"] == 0 and list(full["steps"]) == ["1"], full
-    decoded = [json.loads(line) for line in (tmp_path / "full.jsonl").read_text().splitlines()]
+    decoded = [json.loads(line) for line in (run.folder / "full.jsonl").read_text().splitlines()]
     assert len(decoded) == full["count"]
-    _assert_equal_to_ring(ring.by_seq, decoded, fox.clock_offset_ns)
-    assert fox.lost == 0
-    for rate, dec in decs.items():
-        every = round(seg.tick_rate_hz / rate)
+    _assert_equal_to_ring(run.by_seq, decoded, fox["clock_offset_ns"])
+    assert fox["lost"] == 0
+    assert sorted(fox["decimated"]) == sorted(str(r) for r in DECIMATED_RATES_HZ)
+    for rate, dec in fox["decimated"].items():
+        every = round(fox["tick_rate_hz"] / float(rate))
         assert list(dec["steps"]) == [str(every)] and dec["count"] >= 0.9 * window / every, dec
-        msgs = [json.loads(line) for line in (tmp_path / f"dec{rate}.jsonl").read_text().splitlines()]
+        msgs = [json.loads(line) for line in (run.folder / f"dec{rate}.jsonl").read_text().splitlines()]
         assert all(int(m["seq"]) % every == 0 for m in msgs)
-        _assert_equal_to_ring(ring.by_seq, msgs, fox.clock_offset_ns)
+        _assert_equal_to_ring(run.by_seq, msgs, fox["clock_offset_ns"])
 
 
 def test_transforms_mode_fault_and_command_events(live, fx):

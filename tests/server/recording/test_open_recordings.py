@@ -5,8 +5,9 @@ as CSV and Parquet through the API, each compared sample for sample with the sha
 ring the records came from.
 
 The live recording lasts 60 s (120 000 samples), longer than the ring's 32.8 s: the records
-are collected from the segment as the loop commits them (tests/ring_helpers.py), and one
-worker makes the recording once for the module (xdist group).
+are collected from the segment as the loop commits them (tests/ring_helpers.py).  It is the
+session's live run (tests/live_run.py), made in a process of its own while other tests run;
+one worker checks it for the module (xdist group), through an app on its recordings folder.
 """
 
 from __future__ import annotations
@@ -28,20 +29,14 @@ from mcap_protobuf.decoder import DecoderFactory
 from server.protocol import proto
 from server.protocol.layout import FIELD_UNITS, RECORD_FIELDS
 from server.recording.mcap_io import RECORDS_TOPIC, load_recording
-from server.testing.waiting import wait_until
 
-from ...ring_helpers import RingCollector
-from ...state_helpers import ApiRig, api_rig, ok
+from ...live_run import LIVE_SAMPLES, live_result
+from ...state_helpers import ApiRig, api_rig
 
 NODE_DIR = Path(__file__).resolve().parents[2] / "node"
-LIVE_S = 60.0
-"""Length of the live recording, s (the issue's check: a 60 s live recording, every value of
-every sample equal to the shared-memory record it came from; longer than the ring's 32.8 s,
-so the records are collected as the loop commits them)."""
-LIVE_SAMPLES = int(LIVE_S * 2000)
 
-#: (one worker runs them all: the 60 s recording is made once)
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("open-recordings")]
+#: (one worker runs them all: the app on the recording is made once)
+pytestmark = [pytest.mark.slow, pytest.mark.live_run, pytest.mark.xdist_group("open-recordings")]
 
 
 @dataclass
@@ -55,32 +50,15 @@ class Live:
 
 
 @pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Live:
+def live() -> Live:
     """fig4b on the real control process, recorded for 60 s by the recorder process through
-    the API (a parameter change and an annotation in the middle), and every record the loop
-    committed meanwhile (collected from the segment as it went)."""
-    base = tmp_path_factory.mktemp("open-rec")
-    with api_rig(base / "recordings") as rig:
-        tc = rig.tc
-        ok(tc.post("/api/presets/fig4b", json={}))
-        with RingCollector(rig.hub.seg.name, history=2000) as collected:  # 1 s before the start
-            name = ok(tc.post("/api/recordings/start", json={"name": "live open", "notes": "open format"}))["name"]
-
-            def samples() -> int:
-                listed = {x["name"]: x for x in tc.get("/api/recordings").json()["recordings"]}
-                return int(listed.get(name, {}).get("samples") or 0)
-
-            wait_until(lambda: samples() >= LIVE_SAMPLES // 2, timeout_s=LIVE_S + 30, what="half the samples recorded",
-                       describe=lambda: tc.get("/api/recordings").json())
-            ok(tc.patch("/api/params", json={"set": {"position.rho_Nm": 0.023}}))
-            ok(tc.post("/api/recordings/annotate", json={"text": "halfway"}))
-            wait_until(lambda: samples() >= LIVE_SAMPLES, timeout_s=LIVE_S + 30, what="all the samples recorded",
-                       describe=lambda: tc.get("/api/recordings").json())
-            stop = ok(tc.post("/api/recordings/stop"))
-        assert collected.lost == 0
-        snap = collected.records
-        ring = {int(q): r for q, r in zip(snap["seq"].tolist(), snap)}
-        yield Live(rig, name, rig.recordings_dir / name, ring, snap, stop)
+    the API (a parameter change and an annotation in the middle), every record the loop
+    committed meanwhile (collected from the segment as it went), and an app (on a control
+    process of its own) serving the recordings folder."""
+    run = live_result()
+    assert run.lost == 0
+    with api_rig(run.recordings_dir) as rig:
+        yield Live(rig, run.name, run.path, run.ring, run.records, run.stop)
 
 
 def _same(value: Any, want: Any) -> bool:
