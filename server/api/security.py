@@ -23,7 +23,8 @@ from urllib.parse import urlsplit
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-__all__ = ["TOKEN_COOKIE", "ControlLease", "TokenCheck", "add_guard", "client_id", "origin_allowed", "same_origin"]
+__all__ = ["TOKEN_COOKIE", "ControlLease", "TokenCheck", "add_guard", "client_id", "origin_allowed", "same_origin",
+           "url_host"]
 
 #: the cookie that carries the token for the 3D view's own requests (path /viser)
 TOKEN_COOKIE = "sealab_token"
@@ -35,6 +36,12 @@ def client_id(value: str | None) -> str | None:
     """A panel's id from ``X-SEALab-Client`` (or the stream's ``?client=``); None if absent
     or not 4–64 letters, digits, ``_`` or ``-``."""
     return value if value and _CLIENT_RE.fullmatch(value) else None
+
+
+def url_host(host: str) -> str:
+    """``host`` as the host part of a URL: an IPv6 address in brackets (``http://[::1]:8000/``;
+    unbracketed, ``http://::1:8000/`` is no URL a browser opens), anything else as it is."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
 
 
 def same_origin(origin: str, host: str | None) -> bool:

@@ -78,12 +78,15 @@ def _bind_web(host: str, port: int) -> socket.socket:
     Raises:
         WebPortBusy: the address cannot be bound (in use, or not an address of this machine).
     """
+    from server.api.security import url_host
+
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     try:
         return socket.create_server((host, port), family=family, backlog=2048)
     except OSError as exc:
         reason = os.strerror(exc.errno) if exc.errno else str(exc)
-        raise WebPortBusy(f"cannot listen on {host}:{port}: {reason}", in_use=exc.errno == errno.EADDRINUSE) from exc
+        raise WebPortBusy(f"cannot listen on {url_host(host)}:{port}: {reason}",
+                          in_use=exc.errno == errno.EADDRINUSE) from exc
 
 
 def _bind_foxglove(host: str, port: int, foxglove_port: int | None, token: str | None,
@@ -293,11 +296,13 @@ def serve(*, backend: str = "sim", backend_options: Mapping[str, Any] | None = N
                 view, shown_viser_port = None, None
         app = create_app(hub, viser_port=shown_viser_port, token=token, cors_origins=tuple(cors_origins),
                          recordings_dir=recordings)
-        url = f"http://{host}:{port}/" + (f"?token={token}" if token else "")
+        from server.api.security import url_host
+
+        url = f"http://{url_host(host)}:{port}/" + (f"?token={token}" if token else "")
         print(f"sealab serve: panel at {url}  (API docs at /docs)", file=sys.stderr, flush=True)
         if live is not None:
             live.start(hub, app.state.lease)
-            print(f"sealab serve: Foxglove live at ws://{host}:{live.port}/" + (f"?token={token}" if token else "")
+            print(f"sealab serve: Foxglove live at {live.url}" + (f"?token={token}" if token else "")
                   + "  (Foxglove: Open connection → Foxglove WebSocket)", file=sys.stderr, flush=True)
         server = _server_class()(uvicorn.Config(app, host=host, port=port, log_level="warning"))
         server.run(sockets=[web])

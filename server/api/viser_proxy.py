@@ -36,7 +36,7 @@ from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
 
-from server.api.security import origin_allowed
+from server.api.security import origin_allowed, url_host
 
 __all__ = ["viser_proxy_router"]
 
@@ -66,8 +66,8 @@ def viser_proxy_router(target_port: int, prefix: str = "/viser", *, target_host:
     """
     if not prefix.startswith("/") or prefix.endswith("/"):
         raise ValueError(f"prefix must look like '/viser', got {prefix!r}")
-    http_base = f"http://{target_host}:{int(target_port)}"
-    ws_base = f"ws://{target_host}:{int(target_port)}"
+    http_base = f"http://{url_host(target_host)}:{int(target_port)}"
+    ws_base = f"ws://{url_host(target_host)}:{int(target_port)}"
     router = APIRouter(prefix=prefix, tags=["viser"])
 
     @router.get("", include_in_schema=False)

@@ -190,6 +190,46 @@ def test_serve_on_a_taken_port_exits_2_naming_it_before_anything_starts(tmp_path
         assert live_status(api)["alive"]
 
 
+def _ipv6_loopback() -> bool:
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback (::1) on this machine")
+def test_serve_on_an_ipv6_host_prints_bracketed_addresses_that_answer(tmp_path):
+    """test that `sealab serve --host ::1` prints the panel's and Foxglove's addresses with the
+    IPv6 address in brackets (http://[::1]:P/: unbracketed it is no URL), and that the API
+    answers at the panel address as printed, with no token (::1 is loopback)"""
+    import httpx
+
+    from server.testing.browser import announced_port
+
+    shm = test_segment_name("v6")
+    proc = start_serve(shm, 0, "--host", "::1", "--no-viser", recordings=str(tmp_path))
+    try:
+        port = announced_port(proc, proc.log_path)
+        # the Foxglove line follows the panel's once the Foxglove server has started
+        log = wait_until(lambda: "Foxglove live at" in (out := output_tail(proc)) and out, timeout_s=30,
+                         what="the Foxglove address printed", describe=lambda: output_tail(proc))
+        panel = re.search(r"panel at (\S+)", log)
+        assert panel and panel.group(1) == f"http://[::1]:{port}/", log
+        fox = re.search(r"Foxglove live at ws://\[::1\]:(\d+)/ ", log)
+        assert fox and int(fox.group(1)) not in (0, port), log
+        with httpx.Client(base_url=panel.group(1), timeout=10.0) as api:
+            st = wait_until(lambda: (r := api.get("/api/status")).status_code == 200 and r.json()["alive"] and r.json(),
+                            timeout_s=30, what="the API at the printed address", describe=lambda: output_tail(proc))
+            assert st["alive"] and api.get("/").status_code == 200
+    finally:
+        stop(proc)
+    assert not segment_exists(shm), output_tail(proc)
+
+
 def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_torque():
     """test that with the emulated SEA in a process of its own (loopback CAN), kill -9 of the
     control process makes the device's watchdog zero the torque within its timeout"""

@@ -57,7 +57,7 @@ from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 from server.api.foxglove_live.gate import THREAD_PREFIX, Gate, name_thread
 from server.api.foxglove_live.parameters import ParameterBridge, to_parameter
 from server.api.hub import Hub
-from server.api.security import ControlLease, TokenCheck
+from server.api.security import ControlLease, TokenCheck, url_host
 from server.protocol import proto
 from server.recording.mcap_io import FAULT_TOPIC, MODE_TOPIC, RECORDS_TOPIC, TF_LINK_TOPIC, TF_MOTOR_TOPIC, topic_for
 
@@ -151,7 +151,7 @@ class FoxgloveLive:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.gate.host}:{self.port}/"
+        return f"ws://{url_host(self.gate.host)}:{self.port}/"
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self, hub: Hub, lease: ControlLease) -> None:
