@@ -184,7 +184,8 @@ def start(folder: Path) -> bool:
                         cwd=str(Path(__file__).resolve().parents[1]))
     _started.append(proc)  # reaped by stop_run (or when this process ends)
     (folder / "log").write_text(str(proc.log_path))
-    (folder / "pid").write_text(str(proc.pid))
+    (folder / "pid.part").write_text(str(proc.pid))
+    os.replace(folder / "pid.part", folder / "pid")  # whole, for a reader in another process
     return True
 
 
