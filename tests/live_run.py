@@ -72,11 +72,9 @@ class LiveRun:
 
     def by_seq(self, seqs: np.ndarray) -> np.ndarray:
         """The collected records of ``seqs`` (each must have been collected)."""
-        idx = np.searchsorted(self.records["seq"], seqs)
-        assert np.all(idx < len(self.records)) and np.array_equal(self.records["seq"][idx], seqs), (
-            f"records not collected (collected seq {self.records['seq'][:1]}…{self.records['seq'][-1:]}, "
-            f"lost {self.lost})")
-        return self.records[idx]
+        from tests.ring_helpers import records_by_seq
+
+        return records_by_seq(self.records, seqs, self.lost)
 
 
 # -- the run (in its own process) ------------------------------------------------------------

@@ -68,8 +68,13 @@ class RingCollector:
 
     def by_seq(self, seqs: np.ndarray) -> np.ndarray:
         """The collected records of ``seqs`` (each must have been collected)."""
-        recs = self.records
-        idx = np.searchsorted(recs["seq"], seqs)
-        assert np.all(idx < len(recs)) and np.array_equal(recs["seq"][idx], seqs), \
-            f"records not collected (collected seq {recs['seq'][:1]}…{recs['seq'][-1:]}, lost {self.lost})"
-        return recs[idx]
+        return records_by_seq(self.records, seqs, self.lost)
+
+
+def records_by_seq(records: np.ndarray, seqs: np.ndarray, lost: int = 0) -> np.ndarray:
+    """The records (in seq order) of ``seqs``; asserts each is there (``lost``: how many the
+    collector missed, for the message)."""
+    idx = np.searchsorted(records["seq"], seqs)
+    assert np.all(idx < len(records)) and np.array_equal(records["seq"][idx], seqs), \
+        f"records not collected (collected seq {records['seq'][:1]}…{records['seq'][-1:]}, lost {lost})"
+    return records[idx]
