@@ -614,15 +614,23 @@ def run_device_process(*, channel: str, interface: str = "sealab-tcp", listen: b
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
     except (OSError, AttributeError, ValueError) as exc:
         print(f"emulated device: warning: no real-time scheduling ({exc})", file=sys.stderr)
-    stop = threading.Event()
+    # a flag, not a threading.Event: a handler that sets an Event can wait forever for the
+    # event's lock, held by the main thread it interrupted inside Event.wait
+    stop = {"stop": False}
+
+    def on_signal(_signum: int, _frame: object) -> None:
+        stop["stop"] = True
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     dev.start()
     try:
-        while not stop.is_set():
+        while not stop["stop"]:
             print(json.dumps({"t_s": time.monotonic(), "state": dev.state.name, "fault": dev.fault_code.name,
                               "tau_Nm": dev.applied_torque_Nm}), flush=True)
-            stop.wait(status_interval_s)
+            next_s = time.monotonic() + status_interval_s
+            while not stop["stop"] and time.monotonic() < next_s:
+                time.sleep(min(0.05, status_interval_s))
     except BrokenPipeError:
         pass
     finally:

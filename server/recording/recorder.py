@@ -158,6 +158,7 @@ class Recorder:
         self._writer: RecordingWriter | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._signalled = False  # set by stop_on_signal, seen by run()
         self._events: collections.deque[tuple[str, bytes, int]] = collections.deque()
         self._state = "new"  # new → running → stopped
         self._error: BaseException | None = None
@@ -241,6 +242,14 @@ class Recorder:
         if self._seg is not None and not self._stop.is_set():
             self._stop_target = self._seg.write_count - 1
         self._stop.set()
+
+    def stop_on_signal(self) -> None:
+        """:meth:`request_stop` for a signal handler: only sets a flag, which :meth:`run` sees
+        within ``poll_interval_s``.  A handler runs in the main thread between two bytecodes,
+        possibly inside ``threading.Event.wait`` while it holds the event's lock; the
+        ``Event.set`` of :meth:`request_stop` would then wait for that lock forever (a
+        recorder that ignored SIGTERM, seen in the test suite).  Takes no lock."""
+        self._signalled = True
 
     def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
         """Stop: drain what the writer wrote until now, write the summary, close the file.
@@ -340,7 +349,7 @@ class Recorder:
         clean = False
         try:
             while True:
-                if stop is not None and stop.is_set() and not self._stop.is_set():
+                if (self._signalled or (stop is not None and stop.is_set())) and not self._stop.is_set():
                     self.request_stop()
                 stopping = self._stop.is_set()
                 got = self._drain(seg, writer)
@@ -492,7 +501,7 @@ def run_recorder_process(*, shm: str, path: str | os.PathLike[str], name: str = 
             return 2
 
     def on_signal(signum: int, _frame: object) -> None:
-        rec.request_stop()
+        rec.stop_on_signal()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)

@@ -52,8 +52,15 @@ def run_replay(*, shm: str, records: str | os.PathLike[str], rate_hz: float = 20
     if data.dtype != RECORD_DTYPE:
         raise ValueError(f"{records}: dtype does not match RECORD_DTYPE")
     data = np.ascontiguousarray(data)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = threading.Event()  # set by the stdin thread; SIGTERM sets a flag (see below)
+    signalled = {"stop": False}
+
+    def on_sigterm(_signum: int, _frame: object) -> None:
+        # not stop.set(): the handler may have interrupted the main thread inside
+        # stop.wait() while it holds the event's lock, and would wait for it forever
+        signalled["stop"] = True
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     seg = StateSegment.create(shm, tick_rate_hz, capacity=capacity)
     try:
         seg.set_state(WriterState.RUNNING)
@@ -67,7 +74,7 @@ def run_replay(*, shm: str, records: str | os.PathLike[str], rate_hz: float = 20
         n_data = len(data)
         t0 = time.monotonic_ns()
         i = 0
-        while not stop.is_set():
+        while not (stop.is_set() or signalled["stop"]):
             due = int((time.monotonic_ns() - t0) * rate_hz / 1e9) + 1
             if not loop:
                 due = min(due, n_data)
@@ -87,7 +94,7 @@ def run_replay(*, shm: str, records: str | os.PathLike[str], rate_hz: float = 20
             stop.set()
 
         threading.Thread(target=wait_stdin, daemon=True).start()
-        while not stop.wait(0.05):
+        while not (stop.wait(0.05) or signalled["stop"]):
             seg.touch()
     finally:
         seg.close()

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import threading
 import uuid
 from pathlib import Path
 
@@ -357,6 +358,39 @@ def test_subprocess_recorder_stops_cleanly(tmp_path: Path) -> None:
         assert rec.metadata["sealab.summary"]["clean_stop"] == "true"
         assert [e["payload"] for e in rec.events if e["channel"] == "command"] == [{"mode": "force"}]
         assert rec.config == {"mode": "force"}
+
+
+def test_a_stop_by_signal_takes_no_lock_and_still_drains_everything(tmp_path: Path) -> None:
+    """test that the recorder's signal-handler stop returns while the main thread it would
+    interrupt holds the stop event's lock (inside ``Event.wait``), and that the recording then
+    stops with every record the writer wrote: SIGTERM once left a recorder waiting for that
+    lock forever"""
+    want = _deterministic_records(2000)
+    path = tmp_path / "sig.mcap"
+    with ReplayWriter(_name(), want, rate=8000.0) as w:
+        rec = Recorder(w.name, path)
+        rec.start()
+        w.go()
+        assert w.wait_done() == 2000
+        handled = threading.Event()
+
+        def interrupted_inside_wait() -> None:
+            # what a signal handler sees: the lock Event.wait holds, taken by this thread
+            with rec._stop._cond:  # noqa: SLF001 - the lock the handler must not need
+                rec.stop_on_signal()
+                handled.set()
+
+        t = threading.Thread(target=interrupted_inside_wait, daemon=True)
+        t.start()
+        assert handled.wait(5.0), "the signal-handler stop waited for the lock the interrupted thread holds"
+        t.join(5.0)
+        wait_until(lambda: not rec.status()["running"], timeout_s=10.0, what="the recorder stopped after the flag",
+                   describe=rec.status)
+        final = rec.stop()
+    assert (final["samples"], final["drops"]) == (2000, 0), final
+    records, _events, metadata = read_recording(path)
+    _assert_same_records(records, want)
+    assert metadata["sealab.summary"]["clean_stop"] == "true"
 
 
 def test_subprocess_recorder_reports_missing_segment(tmp_path: Path) -> None:
