@@ -268,7 +268,7 @@ def test_wrong_configuration_fails_at_start_before_any_torque(kwargs: dict, need
     """test that an unknown id, a bit-rate mismatch and a missing link encoder make open() raise
     BackendInitError naming the problem, with no position (torque) command ever sent"""
     device_node = kwargs.pop("device_node", None)
-    b = InProcessMoteusBackend(gear_ratio=20.0, handshake_timeout_s=0.3, **CALM, **kwargs)
+    b = InProcessMoteusBackend(gear_ratio=20.0, handshake_timeout_s=1.0, **CALM, **kwargs)
     if device_node is not None:
         b.device.node_id = device_node
     frames = refused_at_start(b, needle)

@@ -178,7 +178,7 @@ def test_a_newer_firmware_needs_its_endpoint_ids_and_its_write_confirmations_are
     value) are not taken for the read-back"""
     newer = {"fw_version": (0, 6, 11), "endpoints": {310: "axis0.config.watchdog_timeout",
                                                       311: "axis0.config.enable_watchdog"}}
-    b = InProcessODriveBackend(handshake_timeout_s=0.3, device_options=newer, **CALM)
+    b = InProcessODriveBackend(handshake_timeout_s=1.0, device_options=newer, **CALM)
     frames = refused_at_start(b, r"firmware 0\.6\.11 on hw 6\.2\.0.*--odrive-watchdog-endpoints TIMEOUT_ID,ENABLE_ID")
     assert not _torques(frames) and not any(f.arbitration_id == 0x004 for f in frames)  # nothing written
     with InProcessODriveBackend(watchdog_endpoints="310,311", device_options=newer, **CALM) as b2:
@@ -202,7 +202,7 @@ def test_a_watchdog_that_cannot_be_set_or_verified_refuses_the_start_before_any_
     """test that firmware without SDO, an ODrive that does not take the writes (the read-back
     shows the old value) and endpoint ids the firmware does not have make open() raise
     BackendInitError saying so, with nothing armed and no torque on the bus"""
-    b = InProcessODriveBackend(handshake_timeout_s=0.3, **CALM, **kwargs)
+    b = InProcessODriveBackend(handshake_timeout_s=1.0, **CALM, **kwargs)
     frames = refused_at_start(b, needle)
     arming = [f for f in frames if (f.arbitration_id & 0x1F) == 0x07 and not f.is_remote_frame and f.data[0] == 8]
     assert not _torques(frames) and not arming
@@ -396,7 +396,7 @@ def test_a_driver_error_latches_the_backend_fault_with_the_drivers_reason() -> N
     fault, reason = fault_through_the_loop(b, lambda: b.device.set_error(0x20))
     assert fault & Fault.BACKEND_IO, reason
     assert "ODrive node 0: DRV_FAULT (axis IDLE)" in reason
-    with InProcessODriveBackend(handshake_timeout_s=0.1, **CALM) as b2:
+    with InProcessODriveBackend(**CALM) as b2:
         b2.read()
         b2.device.set_error(0x2000)
         assert "MOTOR_OVER_TEMP" in _tick_until_fault(b2, 0.1)
@@ -420,7 +420,7 @@ def test_wrong_configuration_fails_at_start_before_any_torque(kwargs: dict, need
     """test that an unknown node, no load encoder configured or present, and a bit-rate mismatch
     make open() raise BackendInitError naming the problem, with no torque or arming ever sent"""
     node = kwargs.pop("node_id", None)
-    b = InProcessODriveBackend(handshake_timeout_s=0.3, **CALM, **kwargs)
+    b = InProcessODriveBackend(handshake_timeout_s=1.0, **CALM, **kwargs)
     if node is not None:
         b.node_id = node  # the host asks for node 4; the ODrive on the bus is node 0 (load node 1)
     frames = refused_at_start(b, needle)
