@@ -10,11 +10,12 @@ from typing import Any
 
 from server.testing.browser import chromium
 
-QUIET = "viser=0&rate=20"
+QUIET = "viser=0&rate=10"
 """The panel's query for tests: the 3D view hidden (viser renders with software WebGL in
-headless Chromium) and 20 stream frames/s.  At the default 60 frames/s a panel keeps a core
-of this machine busy (Chromium 108 %, measured), at 20 about 60 %: the browser tests of two
-workers then leave the loops and servers they test some CPU."""
+headless Chromium) and 10 stream frames/s.  A panel's Chromium costs this machine about a
+core at the default 60 frames/s (113 %, measured with the 3D view hidden), 67 % at 20 and
+57 % at 10 (a third of it the page's fixed cost: 32 % at 1 frame/s): the browser tests of
+two workers then leave the loops and servers they test some CPU."""
 
 
 @contextlib.contextmanager
