@@ -2,7 +2,7 @@
 # Set up everything the tests need, then run the whole suite in a random order on two workers
 # (the seed is printed; SEALAB_TEST_WORKERS=0 runs it in one process, where
 # `-p randomly --randomly-seed=N` repeats an order exactly).  Extra arguments go to pytest.
-#   bash scripts/test.sh                      # everything (≈ 7–9.5 min on a 2-core machine)
+#   bash scripts/test.sh                      # everything (≈ 6–9 min on a 2-core machine)
 #   bash scripts/test.sh --coverage           # everything under coverage, subprocesses included,
 #                                             # the coverage per package printed and held to its
 #                                             # minimums (≈ 20 min, in one process: the 2 kHz
