@@ -36,7 +36,8 @@ sent (:meth:`StateSegment.since`, as the recorder and the stream read the ring),
 with one numpy copy (:func:`server.protocol.proto.encode_records`) and hands them to the SDK,
 which queues up to :data:`BACKLOG_MESSAGES` messages per client (the oldest are dropped past
 that: a client that stalls longer loses samples, the loop never waits).  With no subscriber
-it only follows the ring's head.  Parameters: :mod:`server.api.foxglove_live.parameters`.
+it only follows the ring's head, every :data:`IDLE_POLL_S` (a first subscriber's first batch
+may then reach up to that far back).  Parameters: :mod:`server.api.foxglove_live.parameters`.
 """
 
 from __future__ import annotations
@@ -61,8 +62,8 @@ from server.api.security import ControlLease, TokenCheck, url_host
 from server.protocol import proto
 from server.recording.mcap_io import FAULT_TOPIC, MODE_TOPIC, RECORDS_TOPIC, TF_LINK_TOPIC, TF_MOTOR_TOPIC, topic_for
 
-__all__ = ["BACKLOG_MESSAGES", "COMMAND_TOPIC", "DECIMATED_RATES_HZ", "FAULT_TOPIC", "FoxgloveLive", "MODE_TOPIC",
-           "PARAM_TOPIC", "POLL_S", "RECORD_TOPIC", "TF_LINK_TOPIC", "TF_MOTOR_TOPIC", "TF_RATE_HZ",
+__all__ = ["BACKLOG_MESSAGES", "COMMAND_TOPIC", "DECIMATED_RATES_HZ", "FAULT_TOPIC", "FoxgloveLive", "IDLE_POLL_S",
+           "MODE_TOPIC", "PARAM_TOPIC", "POLL_S", "RECORD_TOPIC", "TF_LINK_TOPIC", "TF_MOTOR_TOPIC", "TF_RATE_HZ",
            "decimated_topic"]
 
 log = logging.getLogger("sealab.foxglove")
@@ -78,7 +79,11 @@ COMMAND_TOPIC = topic_for("command")
 PARAM_TOPIC = topic_for("param")
 
 POLL_S = 0.004
-"""Period of the publisher, s (8 records at 2 kHz per batch)."""
+"""Period of the publisher while a client subscribes to a record-like topic, s (8 records at
+2 kHz per batch)."""
+IDLE_POLL_S = 0.05
+"""Period of the publisher while no client subscribes to one, s: it only follows the ring's
+head and the parameters (at 250 wake-ups/s it cost a server 2 % of a core with no client)."""
 BACKLOG_MESSAGES = 16384
 """Messages the SDK queues per client before it drops the oldest (8 s at full rate)."""
 STATUS_POLL_S = 0.05
@@ -284,7 +289,8 @@ class FoxgloveLive:
         next_status = 0.0
         record_like = [self._record, *(c for _, c in self._decimated), *(c for c, _, _ in self._tf),
                        self._mode, self._fault]
-        while not self._stop.wait(POLL_S):
+        period_s = POLL_S
+        while not self._stop.wait(period_s):
             try:
                 now = time.monotonic()
                 if now >= next_status:
@@ -295,7 +301,9 @@ class FoxgloveLive:
                 if not any(c.has_sinks() for c in record_like):
                     seq = seg.write_count - 1  # nobody listens: follow the head
                     self._last = {"mode": None, "fault": None}
+                    period_s = IDLE_POLL_S
                     continue
+                period_s = POLL_S
                 res = seg.since(seq, max_records=MAX_BATCH)
                 self.lost += res.lost
                 recs = res.records
