@@ -83,7 +83,7 @@ POLL_S = 0.004
 2 kHz per batch)."""
 IDLE_POLL_S = 0.05
 """Period of the publisher while no client subscribes to one, s: it only follows the ring's
-head and the parameters (at 250 wake-ups/s it cost a server 2 % of a core with no client)."""
+head and the parameters (at 250 wake-ups/s it cost an idle server 1 % of a core)."""
 BACKLOG_MESSAGES = 16384
 """Messages the SDK queues per client before it drops the oldest (8 s at full rate)."""
 STATUS_POLL_S = 0.05
