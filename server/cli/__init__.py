@@ -12,7 +12,10 @@
 
 Each subcommand lives in a module of this package (:data:`COMMANDS`) with a function
 ``configure(name, parser)`` that declares its arguments and sets ``func``; only the module of
-the command asked for is imported, so ``sealab sim`` never imports the web server or python-can.
+the command asked for is imported, so ``sealab sim`` never imports the web server or python-can;
+of the backends, only the one the command line names declares its flags
+(:func:`server.cli.options.backend_flags_of`), so ``sealab control --backend sim`` never
+imports python-can either.
 Hidden subcommands (:data:`HIDDEN`) start the processes the product itself runs
 (``python -m server.cli _recorder ...``).  The functions they call take typed keyword
 arguments; nothing outside this package imports it.
@@ -80,8 +83,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     first = argv[0] if argv and not argv[0].startswith("-") else None
     if first in HIDDEN:
         args = hidden_parser(first).parse_args(argv[1:])
-    else:
-        args = build_parser(first if first in COMMANDS else None).parse_args(argv)
+        return int(args.func(args) or 0)
+    from server.cli.options import backend_flags_of, backend_named_in
+
+    command = first if first in COMMANDS else None
+    with backend_flags_of(backend_named_in(argv)):  # the named backend's flags, not every one's
+        args, left = build_parser(command).parse_known_args(argv)
+    if left:  # e.g. a flag of another backend: with every backend's flags, the error names it
+        args = build_parser(command).parse_args(argv)
     return int(args.func(args) or 0)
 
 

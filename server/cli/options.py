@@ -6,13 +6,20 @@ declares its options as data (:attr:`hardware.Backend.options`); this module tur
 arguments without knowing any backend.  A flag declared by several backends (``--can-channel``
 by ``can`` and ``can-emulated``) is one argument; an option given to a backend that does not
 declare it is refused, naming both.
+
+Declaring every backend's flags imports every backend's module (python-can, cantools, moteus:
+0.2 s of a start).  :func:`backend_flags_of` limits the declaration to the backend a command
+line names; :func:`server.cli.main` parses with that and falls back to every backend's flags
+only when something is left over (a flag of another backend, whose error then names it).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import contextvars
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,8 +27,38 @@ from hardware import BACKENDS, BackendInitError, BackendOption, BackendOptionErr
 from hardware.base import json_object
 from server.settings import DEFAULT_TICK_RATE_HZ, shm_name
 
-__all__ = ["add_backend_arguments", "add_rate_argument", "add_shm_argument", "backend_option_error", "backend_options",
-           "positive_float"]
+__all__ = ["add_backend_arguments", "add_rate_argument", "add_shm_argument", "backend_flags_of",
+           "backend_named_in", "backend_option_error", "backend_options", "positive_float"]
+
+_ONLY: contextvars.ContextVar[str | None] = contextvars.ContextVar("sealab_backend_flags_of", default=None)
+
+
+@contextlib.contextmanager
+def backend_flags_of(backend: str | None) -> Iterator[None]:
+    """Within it, :func:`add_backend_arguments` declares the flags of ``backend`` only (and
+    imports only its module); ``None``: of every backend (the default)."""
+    token = _ONLY.set(backend if backend in BACKENDS else None)
+    try:
+        yield
+    finally:
+        _ONLY.reset(token)
+
+
+def backend_named_in(argv: Sequence[str]) -> str | None:
+    """The backend a command line asks for by ``--backend NAME`` or ``--backend=NAME`` (``sim``
+    when it names none), or None when it asks for help (which lists every backend's options).
+    Only a guess to declare fewer flags: the parse itself decides."""
+    backend = "sim"
+    for i, a in enumerate(argv):
+        if a == "--":
+            break
+        if a in ("-h", "--help"):
+            return None
+        if a == "--backend" and i + 1 < len(argv):
+            backend = argv[i + 1]
+        elif a.startswith("--backend="):
+            backend = a.split("=", 1)[1]
+    return backend
 
 
 def positive_float(text: str) -> float:
@@ -84,9 +121,11 @@ def _parse_with(opt: BackendOption) -> Callable[[str], Any]:
 
 
 def _declared() -> dict[str, tuple[BackendOption, ...]]:
-    """Backend name -> its options, for every registered backend whose module imports."""
+    """Backend name -> its options, for every registered backend whose module imports (or for
+    the one :func:`backend_flags_of` names)."""
     out: dict[str, tuple[BackendOption, ...]] = {}
-    for name in BACKENDS:
+    only = _ONLY.get()
+    for name in BACKENDS if only is None else (only,):
         try:
             out[name] = tuple(backend_class(name).options)
         except BackendInitError:
@@ -96,7 +135,8 @@ def _declared() -> dict[str, tuple[BackendOption, ...]]:
 
 def add_backend_arguments(p: argparse.ArgumentParser) -> None:
     """``--backend NAME``, ``--backend-options JSON`` and one argument per backend option
-    (in groups by the backends that take it); :func:`backend_options` collects them."""
+    (in groups by the backends that take it; within :func:`backend_flags_of`, of that backend
+    only); :func:`backend_options` collects them."""
     p.add_argument("--backend", default="sim", choices=list(BACKENDS), help="the actuator backend (default sim)")
     p.add_argument("--backend-options", type=_json_object, default=None, metavar="JSON",
                    help="JSON object of backend constructor options (the flags below take precedence)")

@@ -447,6 +447,26 @@ def test_control_stops_after_its_duration_and_refuses_bad_options(tmp_path: Path
     assert f"shared memory {name!r}" not in bad.stderr and not (SHM / name).exists(), str(bad)
 
 
+def _imported(stderr: str) -> set[str]:
+    """Top-level packages a process imported, from its ``-X importtime`` lines."""
+    return {line.rsplit("|", 1)[1].strip().split(".")[0] for line in stderr.splitlines()
+            if line.startswith("import time:") and line.count("|") == 2}
+
+
+def test_control_imports_only_the_backend_it_runs(tmp_path: Path) -> None:
+    """test that `sealab control --backend sim` (the real command, run to its end) imports
+    neither python-can, cantools nor moteus: only the named backend's flags are declared
+    (0.2 s of every start); and that with `--backend can-emulated` the check sees them"""
+    heavy = {"can", "cantools", "moteus"}
+    env = {"PYTHONPROFILEIMPORTTIME": "1"}  # = python -X importtime
+    for backend, imports in (("sim", set()), ("can-emulated", {"can", "cantools"})):
+        out = run(tmp_path, "control", "--shm", _shm_name(), "--no-rt", "--backend", backend, "--duration", "0.2",
+                  env=env, timeout_s=60)
+        assert out.returncode == 0 and f"{backend} backend at 2000 Hz" in out.stderr, str(out)
+        assert "import time:" in out.stderr and heavy & _imported(out.stderr) == imports, \
+            (backend, sorted(heavy & _imported(out.stderr)))
+
+
 # ---------------------------------------------------------------------- backend options, --shm
 
 
