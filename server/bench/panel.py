@@ -124,11 +124,15 @@ def ws_latency(url: str, seg: Any, seconds: float) -> dict[str, Any]:
     }
 
 
-def _clock_offset_ns(page: Any) -> tuple[float, float]:
+def _clock_offset_ns(page: Any, budget_s: float = 4.0) -> tuple[float, float]:
     """Browser epoch clock minus Python's time.time_ns(), and the uncertainty (half the
-    round trip), best of 60 tries."""
+    round trip), best of 60 tries or of those made in ``budget_s`` s (at least 5; a page
+    that draws 60 frames/s answers one in 60 ms on a loaded 2-core machine)."""
     best = None
-    for _ in range(60):
+    end = time.monotonic() + budget_s
+    for i in range(60):
+        if i >= 5 and time.monotonic() > end:
+            break
         t0 = time.time_ns()
         b = page.evaluate("performance.timeOrigin + performance.now()")
         t1 = time.time_ns()
@@ -163,7 +167,7 @@ def browser_figures(ctx: Any, srv: Any, seg: Any, seconds: float) -> dict[str, A
         dt = time.monotonic() - t0
         summ = page.evaluate("window.__sealab.summary()")
         painted = np.array(page.evaluate("window.__sealab.plots.metrics.painted"), dtype=float).reshape(-1, 3)
-        offset_ns, offset_err_ns = _clock_offset_ns(page)
+        offset_ns, offset_err_ns = _clock_offset_ns(page, budget_s=max(1.0, seconds / 5))
     finally:
         page.close()
     t_ns = _t_ns_of(seg, painted[:, 0].astype(np.uint64))

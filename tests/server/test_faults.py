@@ -14,7 +14,7 @@ import pytest
 
 from server.ipc.shm import StateSegment, pid_alive, remove_stale_segments
 from server.recording.mcap_io import read_recording, recover
-from server.testing.browser import cmdline
+from server.testing.browser import announced_port, cmdline
 from server.testing.waiting import wait_until
 from tests.loop_helpers import output_tail, popen_logged, segment_exists, test_segment_name
 from tests.serve_helpers import descendants, free_port, serve, start_serve, stop, wait_ready
@@ -122,10 +122,9 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
     """test that `sealab serve` stopped by SIGTERM exits 0 after stopping the control process and
     the recorder it started and removing the segment"""
     shm = test_segment_name("sigterm")
-    port = free_port()
-    proc = start_serve(shm, port, "--no-viser", recordings=str(tmp_path))
+    proc = start_serve(shm, 0, "--no-viser", recordings=str(tmp_path))  # a free port, which it says
     try:
-        api = wait_ready(port)
+        api = wait_ready(announced_port(proc, proc.log_path), proc=proc)
         r = api.post("/api/recordings/start", json={"name": "sigterm"})
         assert r.status_code == 200, r.text
         loop_pid = _control_pid(shm)

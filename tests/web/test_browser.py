@@ -391,8 +391,9 @@ def test_second_panel_takes_control(server, panel, clean):
 def test_panel_with_token(panel, clean, tmp_path):
     """test that a panel opened as http://host/?token=... (a token-protected server) streams
     and acts with the token."""
-    with sealab_server("--token", "sealab-test-token", "--no-viser", auth_token="sealab-test-token",
-                       log_dir=tmp_path) as srv:
+    # the link starts hanging at rest (from the default 0 rad it swings for 5 s before position control may start)
+    with sealab_server("--token", "sealab-test-token", "--no-viser", "--sim-q0-rad", repr(HANG_RAD),
+                       auth_token="sealab-test-token", log_dir=tmp_path) as srv:
         assert srv.http.get("/api/status", headers={"Authorization": ""}).status_code == 401
         page = panel.context.new_page()  # one playwright per process: a new tab of the same browser
         try:
@@ -401,11 +402,11 @@ def test_panel_with_token(panel, clean, tmp_path):
             page.goto(srv.url + "?token=sealab-test-token&rate=20")  # (not QUIET: the 3D view placeholder is checked)
             page.wait_for_selector("#h-stream[data-state=open]", timeout=WAIT_MS)
             page.wait_for_selector("#health[data-state=ok]", timeout=WAIT_MS)
-            # a fresh loop: idle, no fault, the link at rest (within the limits: position control may start)
+            # a fresh loop: idle, no fault, the link at rest where it started (position control may start)
             st = srv.get("/api/status")
             assert st["mode"] == "idle" and st["fault"]["bits"] == 0 and st["preset"] is None, st
-            wait_until(lambda: abs((s := _state(srv))["q_dot_rad_s"]) < 1e-3 and abs(s["q_rad"]) < 3.0,
-                       timeout_s=WAIT_S, what="the link at rest", describe=lambda: _state(srv))
+            wait_until(lambda: abs((s := _state(srv))["q_dot_rad_s"]) < 1e-3 and abs(s["q_rad"] - HANG_RAD) < 1e-3,
+                       timeout_s=WAIT_S, what="the link at rest, hanging", describe=lambda: _state(srv))
             page.click("#mode-switch [data-mode=position]")
             wait_until(lambda: srv.get("/api/status")["mode"] == "position", timeout_s=WAIT_S,
                        what="mode set with the token", describe=lambda: srv.log())
