@@ -236,6 +236,15 @@ class EmulatedSeaDevice(SimulatorControls):
         self._thread.start()
         return self
 
+    @property
+    def bound_channel(self) -> str:
+        """The channel the device answers on: :attr:`channel`, with the port it bound when it
+        listens on a sealab-tcp ``HOST:0`` (known once :meth:`start` opened the bus)."""
+        port = getattr(self._bus, "port", None)
+        if self.interface == "sealab-tcp" and isinstance(port, int) and port > 0:
+            return f"{self.channel.rsplit(':', 1)[0]}:{port}"
+        return self.channel
+
     def stop(self) -> None:
         """Stop the thread and release the bus; safe to call twice."""
         t = self._thread
@@ -589,7 +598,8 @@ def run_device_process(*, channel: str, interface: str = "sealab-tcp", listen: b
         sealab emulated-device --interface sealab-tcp --channel 127.0.0.1:29536 --listen
 
     It prints one JSON line every ``status_interval_s`` s — ``{"t_s": monotonic s, "state",
-    "fault", "tau_Nm": applied torque}`` — on stdout.  Like a driver's firmware it asks for
+    "fault", "tau_Nm": applied torque}`` — on stdout; the first also gives ``"channel"``, the
+    one it answers on (``--listen`` on ``127.0.0.1:0``: the free port it bound).  Like a driver's firmware it asks for
     SCHED_FIFO ``rt_priority`` on ``cpu`` (None: any CPU; a warning on stderr when refused).
     Killing the host's control process leaves this one running: its watchdog then zeroes the
     torque.  Returns the exit status (0).
@@ -624,10 +634,12 @@ def run_device_process(*, channel: str, interface: str = "sealab-tcp", listen: b
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
     dev.start()
+    first: dict[str, str] = {"channel": dev.bound_channel}
     try:
         while not stop["stop"]:
             print(json.dumps({"t_s": time.monotonic(), "state": dev.state.name, "fault": dev.fault_code.name,
-                              "tau_Nm": dev.applied_torque_Nm}), flush=True)
+                              "tau_Nm": dev.applied_torque_Nm, **first}), flush=True)
+            first = {}
             next_s = time.monotonic() + status_interval_s
             while not stop["stop"] and time.monotonic() < next_s:
                 time.sleep(min(0.05, status_interval_s))

@@ -50,7 +50,9 @@ def cmd_device(args: argparse.Namespace) -> int:
 def configure(name: str, p: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``sealab emulated-device``."""
     p.add_argument("--interface", default="sealab-tcp", help="python-can interface (default sealab-tcp)")
-    p.add_argument("--channel", help="its channel, e.g. 127.0.0.1:29536 for sealab-tcp (required without --driver)")
+    p.add_argument("--channel", help="its channel, e.g. 127.0.0.1:29536 for sealab-tcp (required without "
+                                     "--driver; with --listen, port 0 binds a free one, which the first status "
+                                     "line gives)")
     p.add_argument("--listen", action="store_true", help="accept the host's connection (sealab-tcp)")
     p.add_argument("--driver", choices=("moteus", "odrive"),
                    help="an emulated third-party driver instead of the SEA-protocol device (with --control)")

@@ -17,7 +17,7 @@ from server.recording.mcap_io import read_recording, recover
 from server.testing.browser import announced_port, cmdline
 from server.testing.waiting import wait_until
 from tests.loop_helpers import output_tail, popen_logged, segment_exists, test_segment_name
-from tests.serve_helpers import descendants, free_port, serve, start_serve, stop, wait_ready
+from tests.serve_helpers import descendants, serve, start_serve, stop, wait_ready
 from tests.state_helpers import live_status
 
 
@@ -237,17 +237,18 @@ def test_killed_control_process_over_can_leaves_the_device_watchdog_to_zero_the_
 
     from server.ipc.client import LoopClient
 
-    port = free_port()
     shm = test_segment_name("can")
-    dev = subprocess.Popen([sys.executable, "-m", "server.cli", "emulated-device", "--channel", f"127.0.0.1:{port}",
+    # port 0: the device binds a free port and says which (one found free here could be taken first)
+    dev = subprocess.Popen([sys.executable, "-m", "server.cli", "emulated-device", "--channel", "127.0.0.1:0",
                             "--listen", "--status-interval", "0.002"], stdout=subprocess.PIPE, text=True)
     ctl = None
     client = None
     try:
         first = json.loads(dev.stdout.readline())  # the device is up and listening
-        assert first["state"] in ("UNCONFIGURED", "DISABLED")
+        assert first["state"] in ("UNCONFIGURED", "DISABLED") and first["channel"].startswith("127.0.0.1:"), first
+        assert int(first["channel"].rsplit(":", 1)[1]) > 0, first
         ctl = popen_logged([sys.executable, "-m", "server.cli", "control", "--shm", shm, "--backend", "can",
-                            "--can-interface", "sealab-tcp", "--can-channel", f"127.0.0.1:{port}",
+                            "--can-interface", "sealab-tcp", "--can-channel", first["channel"],
                             "--can-max-missed", "100"], f"control-{shm}")
         client = wait_until(lambda: LoopClient.attach(shm, timeout_s=0.5), timeout_s=30,
                             what="the CAN control process running", describe=lambda: output_tail(ctl))
