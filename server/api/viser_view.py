@@ -27,6 +27,11 @@ spring twist is invisible at true scale)::
     /sea/human_target        ghost of the held hand target (visible while the handle is held)
     /sea/human_handle        the "human" of fig6c: a rotation gizmo about the joint axis
 
+The scene is drawn (at ``refresh_hz``) only while a client of viser watches it: with none,
+the refresh thread still reads the loop's status and syncs the widgets, but sends no scene
+update (drawing for nobody cost an idle ``sealab serve`` 3–5 % of a core).  A client that
+connects gets the scene as last drawn, and the next frame ≤ 1/``refresh_hz`` s later.
+
 Angles shown are the simulator truth (``q_true_rad``, ``theta_true_rad``) and fall back to
 the measured ``q_rad``/``theta_rad`` when the truth is NaN (hardware).
 
@@ -134,9 +139,11 @@ class _Binding:
 
 @dataclass
 class ViewStats:
-    """Refresh-thread counters: frames drawn, its CPU time and wall time, s."""
+    """Refresh-thread counters: its frames (the loop's status read, the widgets synced), those
+    that drew the scene (only while a client watches), its CPU time and wall time, s."""
 
     frames: int = 0
+    drawn: int = 0
     cpu_s: float = 0.0
     wall_s: float = 0.0
     errors: int = 0
@@ -593,10 +600,13 @@ class ViserView:
             try:
                 self._read_status()
                 self._schedule_sync()
-                rec = self.client.latest()
+                # nobody watching, nothing drawn: the scene's updates cost an idle server 3-5 % of a
+                # core; a client that connects gets the scene as last drawn, then the next frame
+                rec = self.client.latest() if self.server.get_clients() else None
                 if rec is not None:
                     self._draw(rec)
                     self._update_text(rec)
+                    self.stats.drawn += 1
                 self.stats.frames += 1
             except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the view
                 self.stats.errors += 1

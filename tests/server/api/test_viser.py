@@ -80,9 +80,10 @@ class FakeBrowser:
     sends.  With ``ring`` (a LoopClient) it also notes, for every orientation update of the
     link, the newest record in the ring when the update arrived."""
 
-    def __init__(self, url: str, ring: Any = None) -> None:
+    def __init__(self, url: str, ring: Any = None, *, keep: bool = True) -> None:
         self.url = url
         self.ring = ring
+        self.keep = keep  #: keep the messages (a watcher that stays for the module does not)
         self.messages: list[dict] = []
         #: (link angle about the joint in rad, newest ring seq at arrival)
         self.link_updates: list[tuple[float, int]] = []
@@ -109,7 +110,8 @@ class FakeBrowser:
                 for m in messages:
                     if m["type"] == "SetOrientationMessage" and m["name"] == "/sea/link":
                         self.link_updates.append((_angle_about_joint(m["wxyz"]), newest))
-            self.messages.extend(messages)
+            if self.keep:
+                self.messages.extend(messages)
 
     async def send(self, message: dict) -> None:
         await self.ws.send(msgspec.msgpack.encode(message))
@@ -129,11 +131,44 @@ class FakeBrowser:
         return await asyncio.to_thread(wait_until, cond, timeout_s=timeout_s, what=what)
 
 
+class Watcher:
+    """A viser client that stays connected through the proxy, as a browser showing the 3D view
+    does (the view draws its scene only while a client watches); on a thread of its own."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._browser: FakeBrowser | None = None
+
+    def connect(self) -> None:
+        if self._browser is not None:
+            return
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="viser-watcher", daemon=True)
+        self._thread.start()
+        browser = FakeBrowser(self.url, keep=False)
+        self._browser = asyncio.run_coroutine_threadsafe(browser.__aenter__(), self._loop).result(20)
+
+    def close(self) -> None:
+        if self._browser is None or self._loop is None or self._thread is None:
+            return
+        try:
+            asyncio.run_coroutine_threadsafe(self._browser.__aexit__(None, None, None), self._loop).result(20)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=10)
+            self._loop.close()
+            self._browser = self._loop = self._thread = None
+
+
 class Rig:
-    """The module's control process, hub, view and app; the commands the hub applied."""
+    """The module's control process, hub, view and app; the commands the hub applied; a
+    viser client watching the scene (:class:`Watcher`)."""
 
     def __init__(self, proc: subprocess.Popen, log_path: Path, hub: Hub, view: ViserView, base: str) -> None:
         self.proc, self.log_path, self.hub, self.view, self.base = proc, log_path, hub, view, base
+        self.watcher = Watcher(self.ws_url)
         self.client = hub.client
         self.http = httpx.Client(base_url=base, timeout=10.0)
         self.commands: list[dict] = []  # every command applied through the hub, without its version
@@ -216,6 +251,7 @@ def rig(tmp_path_factory) -> Iterator[Rig]:
         yield r
     finally:
         if r is not None:
+            r.watcher.close()
             r.http.close()
         if server is not None:
             server.should_exit = True
@@ -286,7 +322,10 @@ def clean(rig: Rig) -> dict:
     wait_until(lambda: _view_idle(rig.view) and not _widgets_show(rig.view, rig.config()), timeout_s=10.0,
                what="the view idle, its widgets showing the loop's configuration",
                describe=lambda: (_widgets_show(rig.view, rig.config()), rig.view._hold_rad, rig.view._pending))
-    assert rig.view.last_drawn is not None and rig.view.stats.errors == 0, (rig.view.last_error, rig.view.stats)
+    rig.watcher.connect()  # a client watches: the view draws (a test may have let it go)
+    wait_until(lambda: rig.view.server.get_clients() and rig.view.last_drawn is not None, timeout_s=10.0,
+               what="a viser client watching and a frame drawn", describe=lambda: rig.view.stats)
+    assert rig.view.stats.errors == 0, (rig.view.last_error, rig.view.stats)
     rig.commands.clear()
     return st
 
@@ -337,6 +376,38 @@ def test_proxy_websocket_relays_live_link_angles(rig, clean):
     angles = np.array([a for a, _ in b_updates])
     assert np.ptp(angles) > 0.4, f"the link did not follow the sine: angles span {np.ptp(angles):.3f} rad"
     assert np.all(np.diff(angles[1:]) != 0.0), "an unchanged orientation was sent again"
+
+
+def test_the_scene_is_drawn_only_while_a_client_watches(rig, clean):
+    """test that with no viser client the refresh thread keeps its rate (status, widgets) but
+    draws nothing while the link moves, and that a client connecting then gets the link's
+    orientation updates from records written after it connected"""
+    view, s = rig.view, rig.view.stats
+    rig.watcher.close()
+    try:
+        wait_until(lambda: not view.server.get_clients(), timeout_s=10.0, what="no viser client",
+                   describe=lambda: view.server.get_clients())
+        f0 = s.frames
+        wait_until(lambda: s.frames >= f0 + 2, timeout_s=10.0, what="two refresh frames")  # one drawing ended
+        f1, d1, drawn1 = s.frames, s.drawn, view.last_drawn
+        ok(rig.http.post("/api/sim/reset", json={"q0_rad": -1.0}), "sim reset: the link falls and swings")
+        wait_until(lambda: s.frames >= f1 + 15, timeout_s=10.0, what="15 refresh frames", describe=lambda: s)
+        assert (s.drawn, view.last_drawn) == (d1, drawn1), (s, view.last_drawn, drawn1)
+        seq0 = int(rig.client.latest()["seq"])
+
+        async def check(b: FakeBrowser) -> list:
+            await b.until(lambda: len(b.link_updates) >= 5, timeout_s=10.0, what="5 link updates")
+            return list(b.link_updates)
+
+        updates = rig.browse(check, ring=True)
+        assert s.drawn > d1, s
+        win = rig.client.window(20_000)
+        for angle, newest in updates[1:]:  # the first: the scene as last drawn, sent on connecting
+            assert newest > seq0, (newest, seq0)
+            later = (win["seq"] > seq0) & (win["seq"] <= newest)
+            assert np.min(np.abs(win["q_true_rad"][later] - angle)) < 1e-9, (angle, newest)
+    finally:
+        rig.watcher.connect()
 
 
 def test_proxy_relays_viser_version_refusal(rig, clean):
