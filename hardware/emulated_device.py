@@ -599,8 +599,9 @@ def run_device_process(*, channel: str, interface: str = "sealab-tcp", listen: b
 
     It prints one JSON line every ``status_interval_s`` s — ``{"t_s": monotonic s, "state",
     "fault", "tau_Nm": applied torque}`` — on stdout; the first also gives ``"channel"``, the
-    one it answers on (``--listen`` on ``127.0.0.1:0``: the free port it bound).  Like a driver's firmware it asks for
-    SCHED_FIFO ``rt_priority`` on ``cpu`` (None: any CPU; a warning on stderr when refused).
+    one it answers on (``--listen`` on ``127.0.0.1:0``: the free port it bound).  Like a
+    driver's firmware it asks for SCHED_FIFO ``rt_priority`` on ``cpu`` (None: any CPU; a
+    warning on stderr when refused).
     Killing the host's control process leaves this one running: its watchdog then zeroes the
     torque.  Returns the exit status (0).
 
