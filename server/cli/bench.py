@@ -80,7 +80,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def configure(name: str, p: argparse.ArgumentParser) -> None:
     """Declare the arguments of ``sealab bench``."""
     p.add_argument("what", choices=list(BENCHMARKS), metavar="WHAT",
-                   help="; ".join(f"{k}: {b.help}" for k, b in BENCHMARKS.items()))
+                   help="; ".join(f"{k}: {b.help}" for k, b in BENCHMARKS.items()).replace("%", "%%"))  # literal
     p.add_argument("--seconds", type=float, default=None, metavar="S",
                    help="duration of the timed runs, s (default: the benchmark's; 60 for loop, recorder, can, "
                         "panel, load, foxglove; 3 for shm; 10 for waiter; the recording's length for export, 600)")

@@ -209,6 +209,34 @@ def test_help_lists_every_command(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "invalid choice" in bad.stderr and "_recorder" not in bad.stderr, str(bad)
 
 
+def _subparsers(parser: Any) -> Iterator[tuple[str, Any]]:
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield name, sub
+                yield from _subparsers(sub)
+
+
+def test_every_command_has_a_help(tmp_path: Path) -> None:
+    """test that the help of every command and hidden command formats (a literal % in a help
+    text made `sealab bench --help` raise ValueError), and that `sealab bench --help` (the
+    real command) names every benchmark with its description"""
+    from server.cli import COMMANDS, HIDDEN, build_parser, hidden_parser
+    from server.cli.bench import BENCHMARKS
+
+    parsers = [*_subparsers(build_parser("*")), *((name, hidden_parser(name)) for name in HIDDEN)]
+    assert {name for name, _ in parsers} >= set(COMMANDS) | set(HIDDEN), [name for name, _ in parsers]
+    for name, parser in parsers:
+        assert parser.format_help().strip(), name
+    out = run(tmp_path, "bench", "--help")
+    assert out.returncode == 0 and out.stderr == "", str(out)
+    text = " ".join(out.stdout.split())
+    for key, bench in BENCHMARKS.items():
+        assert f"{key}: {' '.join(bench.help.split())}" in text, (key, str(out))
+
+
 # ---------------------------------------------------------------------- report
 
 
