@@ -1026,3 +1026,42 @@ def test_bench_foxglove(tmp_path: Path) -> None:
     assert fig["target_bridge_cpu_le_20pct"] == (fig["bridge_cpu_1_client_pct"] <= 20), str(proc)
     cpus = fig["client_on_cpus"]
     assert cpus is None or (cpus and default_loop_cpu() not in cpus), str(proc)
+
+
+@pytest.mark.slow
+def test_bench_approach(tmp_path: Path) -> None:
+    """test that `sealab bench approach --quick` (the worst start only) prints the safe start's
+    figures within the approach settings' limits (the defaults: 1 rad/s, 4 rad/s², the
+    motor's 8 N·m) and the experiment after it tracking"""
+    from control_core.approach import ApproachSettings
+
+    limits = ApproachSettings()
+    fig, proc = _bench(tmp_path, "approach", "--quick")
+    assert fig["worst_start_rad"] == -1.0 and fig["approach_phases"] == "move → settle", str(proc)
+    _num(fig, "approach_s", 0.1, 10.0, proc)
+    _num(fig, "approach_peak_torque_Nm", 0.01, 8.0, proc)
+    assert fig["approach_saturated_ticks"] == 0, str(proc)
+    _num(fig, "approach_max_torque_step_Nm", 1e-6, 8.0, proc)
+    _num(fig, "reference_peak_velocity_rad_s", 0.1, limits.v_max_rad_s + 1e-9, proc)
+    _num(fig, "reference_peak_acceleration_rad_s2", 0.1, limits.a_max_rad_s2 + 1e-9, proc)
+    _num(fig, "reference_peak_jerk_rad_s3", 0.1, limits.j_max_rad_s3 + 1e-9, proc)
+    assert fig["engagement_max_torque_step_Nm"] <= fig["engagement_rate_limit_step_Nm"] + 1e-9, str(proc)
+    _num(fig, "compute_p99_us_approach", 0.1, 50_000, proc)
+    _num(fig, "compute_p99_us_experiment", 0.1, 50_000, proc)
+    _num(fig, "experiment_rms_error_rad", 1e-6, 0.05, proc)
+
+
+@pytest.mark.slow
+def test_bench_tune(tmp_path: Path) -> None:
+    """test that `sealab bench tune --quick` runs fig4b trials on the local pool and on a
+    2-worker Dask cluster of its own on loopback, and prints rates whose overhead figure is
+    the one the rates give (no 200-trial study with --quick)"""
+    with leaves_nothing(tmp_prefixes=("sealab-bench-tune-",)):
+        fig, proc = _bench(tmp_path, "tune", "--quick")
+    assert (fig["run_s"], fig["trials_per_round"], fig["rounds"]) == (10.0, 8, 2), str(proc)
+    local, dask = _num(fig, "local_trials_per_s", 0.1, 1000, proc), _num(fig, "dask_trials_per_s", 0.1, 1000, proc)
+    assert len(fig["local_rounds_trials_per_s"]) == len(fig["dask_rounds_trials_per_s"]) == 2, str(proc)
+    assert local == max(fig["local_rounds_trials_per_s"]) and dask == max(fig["dask_rounds_trials_per_s"]), str(proc)
+    assert fig["dask_overhead_pct"] == pytest.approx(100 * (local / dask - 1)), str(proc)
+    assert fig["dask_overhead_limit_pct"] == 15.0 and "study_200_trials_s" not in fig, str(proc)  # --quick
+    _num(fig, "dask_start_s", 0.0, 60.0, proc)
