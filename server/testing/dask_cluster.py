@@ -53,13 +53,14 @@ def loopback_cluster(log_dir: Path, workers: int = 2, timeout_s: float = 60.0
 def _address(info: Path, scheduler: subprocess.Popen, log: Path, timeout_s: float) -> str:
     """The address the scheduler wrote to ``info`` (RuntimeError, with its output, if it
     exits first or does not write it within ``timeout_s``)."""
-    deadline = time.monotonic() + timeout_s
+    t0 = time.monotonic()
     while True:
         with contextlib.suppress(OSError, ValueError, KeyError):  # not written yet, or half
             return str(json.loads(info.read_text())["address"])
-        if scheduler.poll() is not None or time.monotonic() > deadline:
+        if scheduler.poll() is not None or time.monotonic() - t0 > timeout_s:
             state = f"exited with {scheduler.returncode}" if scheduler.poll() is not None else f"no {info.name}"
-            raise RuntimeError(f"dask scheduler: {state} after {timeout_s:g} s:\n{log.read_text(errors='replace')}")
+            raise RuntimeError(f"dask scheduler: {state} after {time.monotonic() - t0:.1f} s:\n"
+                               f"{log.read_text(errors='replace')}")
         time.sleep(0.05)
 
 
