@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import socket
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
@@ -84,21 +86,65 @@ class LocalPool(Execution):
             self._pool = None
 
 
+def _refused(address: str, timeout_s: float) -> bool:
+    """A ``tcp://HOST:PORT`` address whose host refuses a TCP connection (no process listens
+    on the port); ``False`` for other schemes, or when the connection is made or times out
+    (Dask then says what it finds)."""
+    scheme, _, rest = address.partition("://")
+    host, _, port = rest.rpartition(":")
+    if scheme != "tcp" or not port.isdigit():
+        return False
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except ConnectionRefusedError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
+def _client(address: str, timeout_s: float) -> Any:
+    """``distributed.Client(address)``, given up ``timeout_s`` + 1 s on: Dask's own ``timeout``
+    bounds the connection attempts, not the handshake after it (distributed 2026.11
+    ``comm.core.connect`` reads the peer's handshake with no timeout), so a port that accepts
+    and never answers (a hung scheduler, another service) would hang the command forever.
+    The client is made on a daemon thread left behind when it does not return."""
+    from distributed import Client
+
+    box: dict[str, Any] = {}
+
+    def make() -> None:
+        try:
+            box["client"] = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
+        except Exception as exc:  # noqa: BLE001 (raised again by the caller)
+            box["error"] = exc
+
+    t = threading.Thread(target=make, name="dask-connect", daemon=True)
+    t.start()
+    t.join(timeout_s + 1.0)
+    if t.is_alive():
+        raise TimeoutError(f"the port accepted the connection but sent no Dask handshake in {timeout_s + 1:g} s")
+    if "error" in box:
+        raise box["error"]
+    return box["client"]
+
+
 class DaskCluster(Execution):
     """A Dask distributed cluster through :class:`distributed.Client`.  Raises
     :class:`ClusterError` within ``timeout_s`` when the scheduler does not answer."""
 
     def __init__(self, address: str, *, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
-        from distributed import Client
-
         self.address = address
         self.where = f"Dask cluster {address}"
+        start = f"start it with `dask scheduler` and workers with `dask worker {address}`"
+        if _refused(address, timeout_s):  # (Dask would retry for the whole timeout)
+            raise ClusterError(f"cannot reach the Dask scheduler at {address}: the connection was refused "
+                               f"(nothing listens there); {start}")
         try:
-            self.client = Client(address, timeout=f"{timeout_s}s", set_as_default=False)
+            self.client = _client(address, timeout_s)
         except (OSError, TimeoutError, ValueError) as exc:
             raise ClusterError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s "
-                               f"({type(exc).__name__}: {exc}); start it with `dask scheduler` and "
-                               f"workers with `dask worker {address}`") from None
+                               f"({type(exc).__name__}: {exc}); {start}") from None
         self._executor = self.client.get_executor(pure=False)
 
     @property

@@ -5,20 +5,22 @@ unreachable scheduler is a clear error within seconds; ``sealab sweep --cluster`
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 
 import pytest
 
 from server.analysis.sweep import run_one
 from server.testing.dask_cluster import loopback_cluster
-from server.tuning.execution import ClusterError, DaskCluster, open_execution
+from server.tuning.execution import CONNECT_TIMEOUT_S, ClusterError, DaskCluster, open_execution
 from server.tuning.study import Study
-from tests.serve_helpers import free_port
 from tests.server.tuning.helpers import SHORT_S, short_spec
 
 
@@ -60,14 +62,34 @@ def test_a_study_on_two_workers_survives_one_killed_mid_study_and_sweep_runs_the
             assert out["where"] == f"Dask cluster {addr}"
 
 
+@contextlib.contextmanager
+def _port(listening: bool) -> Iterator[int]:
+    """A loopback TCP port of ours: bound only (a connection is refused: nothing listens) or
+    listening and never answering (a connection is made, the Dask handshake gets no reply)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        if listening:
+            s.listen(8)
+        yield s.getsockname()[1]
+
+
 def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
-    """test that a cluster address nobody listens on fails within 5 s, naming the address and
-    how to start a scheduler; a malformed address is refused at once"""
-    addr = f"tcp://127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
-    with pytest.raises(ClusterError) as err:
-        open_execution(addr)
-    assert time.monotonic() - t0 < 5.0
+    """test that a cluster address where nothing listens fails at once (the refused connection
+    said), one that does not answer within the connect timeout (3 s), each naming the address
+    and how to start a scheduler; a malformed address is refused at once"""
+    with _port(listening=False) as port:
+        addr = f"tcp://127.0.0.1:{port}"
+        t0 = time.monotonic()
+        with pytest.raises(ClusterError, match="connection was refused") as err:
+            open_execution(addr)
+        assert time.monotonic() - t0 < 1.0
+    assert addr in str(err.value) and "dask scheduler" in str(err.value)
+    with _port(listening=True) as port:
+        addr = f"tcp://127.0.0.1:{port}"
+        t0 = time.monotonic()
+        with pytest.raises(ClusterError, match=f"within {CONNECT_TIMEOUT_S:g} s") as err:
+            open_execution(addr)
+        assert CONNECT_TIMEOUT_S - 0.1 <= time.monotonic() - t0 < CONNECT_TIMEOUT_S + 5.0
     assert addr in str(err.value) and "dask scheduler" in str(err.value)
     with pytest.raises(ClusterError, match="tcp://HOST"):
         open_execution("127.0.0.1:8786")
@@ -76,12 +98,13 @@ def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
 @pytest.mark.slow
 def test_sweep_and_tune_exit_2_on_an_unreachable_scheduler(tmp_path):
     """test that both commands refuse an unreachable --cluster with the reason, exit 2"""
-    addr = f"tcp://127.0.0.1:{free_port()}"
     env_args = {"capture_output": True, "text": True, "timeout": 60,
                 "env": {**os.environ, "SEALAB_STUDIES": str(tmp_path)}}
-    r = subprocess.run([sys.executable, "-m", "server.cli", "sweep", "fig4b", "--set", "g_dob=100",
-                        "--cluster", addr], **env_args)
-    assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
-    r = subprocess.run([sys.executable, "-m", "server.cli", "tune", "fig4b", "--minimize", "rms_error",
-                        "--space", "g_dob=50:1000:log", "--cluster", addr, "--study", "u"], **env_args)
-    assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
+    with _port(listening=False) as port:
+        addr = f"tcp://127.0.0.1:{port}"
+        r = subprocess.run([sys.executable, "-m", "server.cli", "sweep", "fig4b", "--set", "g_dob=100",
+                            "--cluster", addr], **env_args)
+        assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
+        r = subprocess.run([sys.executable, "-m", "server.cli", "tune", "fig4b", "--minimize", "rms_error",
+                            "--space", "g_dob=50:1000:log", "--cluster", addr, "--study", "u"], **env_args)
+        assert r.returncode == 2 and "cannot reach the Dask scheduler" in r.stderr, r.stderr
