@@ -2,7 +2,9 @@
 with the panel in headless Chromium for the figures the user sees.
 
 ``bench_scope(seconds=...)`` waits until the ring holds 31 s, then measures and prints, each
-with the oscilloscope issue's target (``target_*`` says whether it was met):
+with the oscilloscope issue's target (``target_*`` says whether it was met; the sizes, also
+printed, are those of the targets: ``--quick`` takes a tenth of them and fewer repetitions,
+and gives no ``target_*``, ``None``: every part run once, in ≈ 30 s):
 
 1. **scroll-back request**: 10 s of 3 signals at full rate (20 000 samples, binary), ms,
    p50 / p99 / max of 40 (target ≤ 100 ms);
@@ -29,13 +31,15 @@ with the oscilloscope issue's target (``target_*`` says whether it was met):
 
 The browser runs on the CPUs the control loop does not use, as a user's computer would; the
 page is the panel with the 3D view hidden and one live plot (``?viser=0&plots=position``).
-Usage: ``sealab bench scope [--seconds S] [--json]``; needs playwright and /usr/bin/chromium.
+Usage: ``sealab bench scope [--seconds S] [--quick] [--json]``; needs playwright and /usr/bin/chromium.
 """
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +53,33 @@ TARGET_TRIGGER_TO_SHOWN_MS = 150.0
 TARGET_PAN_ZOOM_FPS = 30.0
 SCOPE = "window.__sealab.scope"
 STATS_SIGNALS = "q_rad,tau_m_applied_Nm,e_q_rad,tau_s_Nm"
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """What the benchmark measures on: samples (at 2 kHz) and repetitions."""
+
+    scroll_samples: int = 20_000
+    """The scroll-back window (10 s of 3 signals), ending as many samples ago."""
+    scroll_reps: int = 40
+    stats_samples: int = 60_000
+    stats_reps: int = 60
+    spectrum_reps: int = 10
+    long_polls: int = 4
+    shown_captures: int = 8
+    pan_zoom_capture_s: float = 30.0
+    min_seconds: float = 3.0
+    """The shortest pan/zoom and lateness phases, s."""
+
+    @property
+    def ring_samples(self) -> int:
+        """The samples the ring must hold before the requests (their windows, 200 spare)."""
+        return max(2 * self.scroll_samples, self.stats_samples) + 2_000
+
+
+FULL = Sizes()
+QUICK = Sizes(scroll_samples=2_000, scroll_reps=5, stats_samples=6_000, stats_reps=5, spectrum_reps=2,
+              long_polls=1, shown_captures=1, pan_zoom_capture_s=2.0, min_seconds=1.0)
 
 
 def _figures(times_ms: list[float]) -> dict[str, float]:
@@ -66,7 +97,7 @@ def _timed(fn: Any, n: int) -> dict[str, float]:
     return _figures(times)
 
 
-def _requests(http: Any, seg: Any) -> dict[str, Any]:
+def _requests(http: Any, seg: Any, sz: Sizes) -> dict[str, Any]:
     """Figures 1 and 2: the scroll-back, statistics and spectrum requests (each on a window
     of the ring taken afresh, so that it is all still there)."""
     from control_core.scope import window_stats_rows
@@ -78,33 +109,39 @@ def _requests(http: Any, seg: Any) -> dict[str, Any]:
         seq1 = seg.write_count - back
         return {"seq0": seq1 - n, "seq1": seq1}
 
-    def scroll() -> None:  # 10 s ending 10 s ago
+    n = sz.scroll_samples
+
+    def scroll() -> None:  # (10 s) ending as long ago
         r = http.get("/api/scope/range", params={
-            "signals": "q_rad,tau_m_applied_Nm,e_q_rad", "format": "binary", **window(20_000, 20_000),
-            "max_points": 200_000})
+            "signals": "q_rad,tau_m_applied_Nm,e_q_rad", "format": "binary", **window(n, n),
+            "max_points": 10 * n})
         r.raise_for_status()
-        assert len(r.content) > 20_000 * 8 * 5
+        assert len(r.content) > n * 8 * 5
 
     for _ in range(3):  # warm: imports, first allocations
         scroll()
-    out["scroll_back_10s_full_rate"] = _timed(scroll, 40)
+    out["scroll_back_samples"] = n
+    out["scroll_back_full_rate"] = _timed(scroll, sz.scroll_reps)
+    m = sz.stats_samples
 
     def stats() -> None:
-        r = http.get("/api/scope/stats", params={"signals": STATS_SIGNALS, **window(60_000)})
+        r = http.get("/api/scope/stats", params={"signals": STATS_SIGNALS, **window(m)})
         r.raise_for_status()
-        assert r.json()["samples"] == 60_000, r.json()["samples"]
+        assert r.json()["samples"] == m, r.json()["samples"]
 
     stats()
-    out["stats_60000_samples_request"] = _timed(stats, 60)
-    recs = seg.since(seg.write_count - 60_001, max_records=60_000).records
+    out["stats_samples"] = m
+    out["stats_request"] = _timed(stats, sz.stats_reps)
+    recs = seg.since(seg.write_count - m - 1, max_records=m).records
     names = STATS_SIGNALS.split(",")
-    out["stats_60000_samples_compute"] = _timed(lambda: window_stats_rows(signal_matrix(recs, names)), 60)
+    out["stats_compute"] = _timed(lambda: window_stats_rows(signal_matrix(recs, names)), sz.stats_reps)
+
     def spectrum(timeout_s: float = 10.0) -> None:
-        http.get("/api/scope/spectrum", params={"signal": "tau_m_applied_Nm", **window(60_000)},
+        http.get("/api/scope/spectrum", params={"signal": "tau_m_applied_Nm", **window(m)},
                  timeout=timeout_s).raise_for_status()
 
     spectrum(60.0)  # the first one imports scipy.signal
-    out["spectrum_60000_samples_request"] = _timed(spectrum, 10)
+    out["spectrum_request"] = _timed(spectrum, sz.spectrum_reps)
     return out
 
 
@@ -235,10 +272,11 @@ _DRIVE_JS = """(durationMs) => new Promise((resolve) => {
 })"""
 
 
-def _pan_zoom(page: Any, http: Any, seconds: float) -> dict[str, Any]:
+def _pan_zoom(page: Any, http: Any, seconds: float, capture_s: float) -> dict[str, Any]:
     """Figure 4 (see the module docstring)."""
-    cap, _ = _show_capture(page, http, 30.0, 0.99, 0.05)
-    page.wait_for_function(f"{SCOPE}.meta && {SCOPE}.meta.samples >= 59000 && {SCOPE}.inflight === null",
+    cap, _ = _show_capture(page, http, capture_s, 0.99, 0.05)
+    need = int(capture_s * 2000 * 0.98)
+    page.wait_for_function(f"{SCOPE}.meta && {SCOPE}.meta.samples >= {need} && {SCOPE}.inflight === null",
                            timeout=30_000)
     samples = page.evaluate(f"{SCOPE}.meta.samples")
     f0, r0 = page.evaluate(f"[{SCOPE}.fetches, {SCOPE}.metrics.redraws]")
@@ -279,8 +317,9 @@ def _lateness(http: Any, seg: Any, seconds: float) -> dict[str, Any]:
     return out
 
 
-def bench_scope(seconds: float = 5.0) -> dict[str, Any]:
-    """Run the measurements above; returns the figures (also printed by ``sealab bench scope``)."""
+def bench_scope(seconds: float = 5.0, quick: bool = False) -> dict[str, Any]:
+    """Run the measurements above (``quick``: on :data:`QUICK`'s sizes, no targets); returns
+    the figures (also printed by ``sealab bench scope``)."""
     from server.ipc.shm import StateSegment
     from server.rt import default_loop_cpu, keep_off_cpus
     from server.testing import browser as h
@@ -289,8 +328,9 @@ def bench_scope(seconds: float = 5.0) -> dict[str, Any]:
     reason = h.chromium_missing()
     if reason:
         raise RuntimeError(f"bench scope needs a browser: {reason}")
-    seconds = max(3.0, float(seconds))
-    out: dict[str, Any] = {}
+    sz = QUICK if quick else FULL
+    seconds = max(sz.min_seconds, float(seconds))
+    out: dict[str, Any] = {"quick": quick}
     with tempfile.TemporaryDirectory(prefix="sealab-bench-scope-") as logs, \
             h.sealab_server(log_dir=Path(logs)) as srv:
         http = srv.http
@@ -299,25 +339,27 @@ def bench_scope(seconds: float = 5.0) -> dict[str, Any]:
         seg = StateSegment.attach(srv.shm)
         try:
             http.post("/api/presets/fig5a").raise_for_status()
-            print("bench scope: filling the ring (31 s)…", flush=True)
-            wait_until(lambda: seg.write_count > 62_000, timeout_s=120, what="a full ring")
-            out.update(_requests(http, seg))
+            need = sz.ring_samples
+            print(f"bench scope: filling the ring ({need / 2000:.0f} s)…", file=sys.stderr, flush=True)
+            wait_until(lambda: seg.write_count > need, timeout_s=need / 500 + 60, what=f"{need} samples in the ring")
+            out.update(_requests(http, seg, sz))
             _reference(http, {"type": "constant", "value": 0.0})
-            out.update(_long_poll_seen(http, seg))
+            out.update(_long_poll_seen(http, seg, sz.long_polls))
             with h.chromium() as ctx:
                 page = ctx.new_page()
                 page.goto(srv.url + "?viser=0&plots=position")  # the scope and one live plot
                 page.wait_for_function(f"window.__sealab && {SCOPE}.ready && {SCOPE}.fetches > 2", timeout=60_000)
                 page.evaluate("document.querySelector('#scope').scrollIntoView()")
                 _reference(http, {"type": "constant", "value": 0.0})
-                out.update(_trigger_to_shown(page, http, seg))
-                out.update(_pan_zoom(page, http, seconds))
+                out.update(_trigger_to_shown(page, http, seg, sz.shown_captures))
+                out.update(_pan_zoom(page, http, seconds, sz.pan_zoom_capture_s))
                 page.close()
             out.update(_lateness(http, seg, seconds))
         finally:
             seg.close()
-    out["target_scroll_back_le_100ms"] = out["scroll_back_10s_full_rate"]["max_ms"] <= TARGET_SCROLL_BACK_MS
-    out["target_stats_le_20ms"] = out["stats_60000_samples_request"]["p99_ms"] <= TARGET_STATS_MS
-    out["target_trigger_to_shown_le_150ms"] = out["trigger_to_capture_shown"]["max_ms"] <= TARGET_TRIGGER_TO_SHOWN_MS
-    out["target_pan_zoom_ge_30fps"] = out["pan_zoom_fps"] >= TARGET_PAN_ZOOM_FPS
+    met = {"target_scroll_back_le_100ms": out["scroll_back_full_rate"]["max_ms"] <= TARGET_SCROLL_BACK_MS,
+           "target_stats_le_20ms": out["stats_request"]["p99_ms"] <= TARGET_STATS_MS,
+           "target_trigger_to_shown_le_150ms": out["trigger_to_capture_shown"]["max_ms"] <= TARGET_TRIGGER_TO_SHOWN_MS,
+           "target_pan_zoom_ge_30fps": out["pan_zoom_fps"] >= TARGET_PAN_ZOOM_FPS}
+    out.update({k: None if quick else v for k, v in met.items()})  # the targets hold for the full sizes
     return out

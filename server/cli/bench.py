@@ -51,7 +51,7 @@ BENCHMARKS: dict[str, Benchmark] = {
                           "(FRFs + fit), the fit's errors, the loop's lateness while it runs"),
     "scope": Benchmark("scope", "bench_scope", "the oscilloscope: scroll-back, statistics and spectrum requests, "
                        "trigger to capture shown in the panel and pan/zoom fps on a 60 000-sample "
-                       "capture (Chromium), the loop's lateness with a trigger armed"),
+                       "capture (Chromium), the loop's lateness with a trigger armed", ("seconds", "quick")),
     "tune": Benchmark("tune", "bench_tune", "tuning: fig4b trials/s on the local pool vs a 2-worker Dask cluster on "
                       "loopback (overhead %), a 200-trial study's time (not with --quick)", ("quick",)),
     "foxglove": Benchmark("foxglove", "bench_foxglove", "the live Foxglove stream at full rate: samples lost, "
@@ -85,7 +85,7 @@ def configure(name: str, p: argparse.ArgumentParser) -> None:
                    help="duration of the timed runs, s (default: the benchmark's; 60 for loop, recorder, can, "
                         "panel, load, foxglove; 3 for shm; 10 for waiter; the recording's length for export, 600)")
     p.add_argument("--quick", action="store_true", help="core: skip the sweep; approach: the worst start only; "
-                   "start: 2 starts, not 5")
+                   "start: 2 starts, not 5; scope: a tenth of the sizes, no targets")
     p.add_argument("--clients", type=int, default=None, help="load: streaming WebSocket clients (default 20)")
     p.add_argument("--rps", type=float, default=None, help="load: REST requests per second (default 200)")
     p.add_argument("--rt", action="store_true", help="can: run the measuring loop real-time (SCHED_FIFO)")

@@ -995,6 +995,39 @@ def test_bench_panel(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.browser
+def test_bench_scope(tmp_path: Path) -> None:
+    """test that `sealab bench scope --quick --seconds 1` measures every part of the
+    oscilloscope on a tenth of the sizes (scroll-back, statistics, spectrum, trigger to a
+    capture shown in Chromium, pan/zoom of the capture, the loop's lateness with a trigger
+    armed) and gives no target verdicts for sizes smaller than the targets'"""
+    from server.bench.scope import QUICK
+    from server.testing.browser import chromium_missing
+
+    reason = chromium_missing()
+    if reason:
+        pytest.skip(reason)
+    with leaves_nothing(tmp_prefixes=("sealab-bench-scope-",)):
+        fig, proc = _bench(tmp_path, "scope", "--quick", "--seconds", "1", timeout_s=300)
+    assert fig["quick"] is True, str(proc)
+    assert (fig["scroll_back_samples"], fig["stats_samples"]) == (QUICK.scroll_samples, QUICK.stats_samples), str(proc)
+    for k in ("scroll_back_full_rate", "stats_request", "stats_compute", "spectrum_request",
+              "trigger_to_capture_in_long_poll", "trigger_to_capture_shown"):
+        _ordered(fig[k], ["p50_ms", "p99_ms", "max_ms"], 0.0, 60_000, proc)
+    # a capture of 2 s at 2 kHz shown whole in the panel, then zoomed and panned on every frame
+    capture = QUICK.pan_zoom_capture_s * 2000
+    _num(fig, "pan_zoom_capture_samples", 0.98 * capture, capture + 2, proc)
+    _num(fig, "pan_zoom_fps", 1, 250, proc)
+    _num(fig, "pan_zoom_views_redrawn_per_s", 0.5, 1000, proc)
+    assert fig["pan_zoom_capture"].startswith("capture"), str(proc)
+    for k in ("lateness_no_trigger", "lateness_trigger_armed"):
+        _ordered(fig[k], ["p99_us", "max_us"], 0.0, 5e6, proc)
+    _num(fig, "captures_taken_meanwhile", 1, 1000, proc)  # a normal-mode trigger on a chattering torque
+    targets = [k for k in fig if k.startswith("target_")]
+    assert len(targets) == 4 and all(fig[k] is None for k in targets), str(proc)
+
+
+@pytest.mark.slow
 @pytest.mark.rt
 def test_bench_foxglove(tmp_path: Path) -> None:
     """test that `sealab bench foxglove --seconds 1` streams every record to a Foxglove client
