@@ -10,12 +10,17 @@ from typing import Any
 
 from server.testing.browser import chromium
 
-QUIET = "viser=0&rate=10"
+QUIET = "viser=0&scope=0&rate=10"
 """The panel's query for tests: the 3D view hidden (viser renders with software WebGL in
-headless Chromium) and 10 stream frames/s.  A panel's Chromium costs this machine about a
-core at the default 60 frames/s (113 %, measured with the 3D view hidden), 67 % at 20 and
-57 % at 10 (a third of it the page's fixed cost: 32 % at 1 frame/s): the browser tests of
-two workers then leave the loops and servers they test some CPU."""
+headless Chromium), the scope card hidden (live, it fetches and draws the ring 8 times a
+second) and 10 stream frames/s.  A panel's Chromium costs this machine about a core at the
+default 60 frames/s (113 %, measured with the 3D view hidden), 67 % at 20 and 57 % at 10 (a
+third of it the page's fixed cost: 32 % at 1 frame/s); at 10 frames/s the scope's live view
+takes a third of the page's and its server's CPU (Chromium 55 → 33 %, the server and loop
+36 → 30 % of a core): the browser tests of two workers then leave the loops and servers
+they test some CPU.  The scope card's own tests show it (:data:`WITH_SCOPE`)."""
+WITH_SCOPE = "viser=0&scope=1&rate=10"
+""":data:`QUIET` with the scope card shown (whatever a page of the test's browser chose)."""
 
 
 @contextlib.contextmanager

@@ -24,7 +24,7 @@ import pytest
 from server.testing.browser import chromium, chromium_missing, colour_stats, read_png, sealab_server, warm_up
 from server.testing.waiting import wait_until
 from tests.state_helpers import ok
-from tests.web.panel_helpers import QUIET
+from tests.web.panel_helpers import WITH_SCOPE
 
 #: (one worker runs the module: its server and page are made once)
 pytestmark = [pytest.mark.xdist_group("scope-browser"), pytest.mark.browser, pytest.mark.slow,
@@ -49,7 +49,7 @@ def page(server):
         pg = ctx.new_page()
         pg.errors = []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
-        pg.goto(server.url + "?" + QUIET)
+        pg.goto(server.url + "?" + WITH_SCOPE)
         pg.wait_for_function(f"window.__sealab !== undefined && {SCOPE}.ready && {SCOPE}.fetches > 2",
                              timeout=int(WAIT_S * 1000))
         pg.locator("#scope").scroll_into_view_if_needed()
@@ -406,3 +406,53 @@ def test_a_live_card_out_of_sight_fetches_no_view_and_is_live_again_in_sight(ser
     finally:
         page.locator("#scope").scroll_into_view_if_needed()
     wait_js(page, f"{SCOPE}.onScreen && {SCOPE}.fetches > {n} + 1")
+
+
+def test_a_hidden_card_asks_nothing_ignores_its_keys_and_is_remembered_until_shown(server):
+    """test that "Hide" leaves the card's header and a message, the page asks no view (no
+    ``/api/scope/range`` request, XY included) for 1 s of loop time and the card's keys do
+    nothing; a reload keeps it hidden (``?scope=1`` shows it for that page only); "Show"
+    brings it back live, fetching again"""
+    seq = lambda: server.get("/api/scope/status")["newest_seq"]  # noqa: E731 - the ring's seq as the clock
+
+    def none_asked_for_1s(asked: list[str]) -> None:
+        del asked[:]
+        s0 = seq()
+        wait_until(lambda: seq() >= s0 + 2000, timeout_s=WAIT_S, what="1 s of loop time")
+        assert asked == [], asked
+
+    with chromium() as ctx:
+        pg = ctx.new_page()
+        errors: list[str] = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        asked: list[str] = []
+        pg.on("request", lambda r: asked.append(r.url) if "/api/scope/range" in r.url else None)
+        plain = server.url + "?viser=0&rate=10"  # no scope= : the page's stored choice decides
+        pg.goto(plain)
+        wait_js(pg, f"window.__sealab !== undefined && {SCOPE}.ready && {SCOPE}.fetches > 2")
+        assert pg.locator("#scope-toggle").inner_text() == "Hide"
+        pg.click("#scope-toggle")
+        assert pg.locator("#scope-body").is_hidden() and pg.locator("#scope-hidden-msg").is_visible()
+        assert pg.locator("#scope-toggle").inner_text() == "Show"
+        assert pg.locator("#scope-toggle").get_attribute("aria-pressed") == "false"
+        wait_js(pg, f"!{SCOPE}.inflight")
+        none_asked_for_1s(asked)
+        pg.keyboard.press("s")  # the card's pause key: off while hidden
+        assert pg.evaluate(f"{SCOPE}.live"), scope(pg)
+        pg.reload()
+        wait_js(pg, f"window.__sealab !== undefined && {SCOPE}.ready")
+        assert pg.evaluate(f"{SCOPE}.hidden") and pg.locator("#scope-body").is_hidden()
+        assert pg.evaluate(f"{SCOPE}.fetches") == 0, scope(pg)
+        none_asked_for_1s(asked)
+        pg.goto(server.url + "?" + WITH_SCOPE)  # ?scope=1: shown, for this page only
+        wait_js(pg, f"{SCOPE}.ready && {SCOPE}.fetches > 2")
+        pg.goto(plain)
+        wait_js(pg, f"window.__sealab !== undefined && {SCOPE}.ready")
+        assert pg.evaluate(f"{SCOPE}.hidden"), scope(pg)
+        pg.click("#scope-toggle")
+        assert pg.locator("#scope-body").is_visible() and pg.locator("#scope-hidden-msg").is_hidden()
+        wait_js(pg, f"{SCOPE}.live && {SCOPE}.fetches > 2")
+        assert any("/api/scope/range" in u for u in asked)
+        pg.reload()  # "Show" remembered
+        wait_js(pg, f"window.__sealab !== undefined && {SCOPE}.ready && {SCOPE}.fetches > 2")
+        assert not errors, errors

@@ -37,6 +37,7 @@ const LONG_POLL_S = 1;       // the trigger's status: one long poll always outst
 const POLL_RETRY_MS = 200;   // after an error, or a status answered at once without a change
 const XY_SETTLE_MS = 150;
 const RING_S = 32;
+const HIDDEN_KEY = "sealab.scope.hidden";   // "Hide" remembered (?scope=0 / ?scope=1 decide for one page)
 
 /** A y range around [lo, hi] with 6 % margins (a flat signal gets ±5 % of its value, or ±1). */
 function padRange(u, lo, hi) {
@@ -147,8 +148,17 @@ export class ScopePanel {
     this.cursorBtns = { a: cursorBtn("a"), b: cursorBtn("b") };
     const keys = h("details", { class: "shortcuts scope-keys", id: "scope-keys" }, h("summary", {}, "Keys"),
       h("dl", {}, ...KEYS.flatMap(([k, d]) => [h("dt", {}, k), h("dd", {}, d)])));
+    this.toggleBtn = h("button", { type: "button", class: "btn btn-small", id: "scope-toggle", "aria-pressed": "true",
+      "aria-controls": "scope-body", onclick: () => this.setHidden(!this.hidden) }, "Hide");
+    this.hiddenMsg = h("p", { class: "hint", id: "scope-hidden-msg", hidden: true },
+      "Scope hidden: it asks the server nothing and draws nothing (live, it fetches the ring 8 times a second). "
+      + "Show brings it back, live.");
+    this.body = h("div", { id: "scope-body" });
     r.replaceChildren(
-      h("h2", { id: "scope-title" }, "Scope ", h("span", { class: "hint" }, "the server's ring at 2 kHz, triggers, cursors · GET /api/scope")),
+      h("h2", { id: "scope-title" }, "Scope ", h("span", { class: "hint" }, "the server's ring at 2 kHz, triggers, cursors · GET /api/scope"),
+        h("span", { class: "spacer" }), this.toggleBtn),
+      this.hiddenMsg, this.body);
+    this.body.append(
       h("div", { class: "toolbar scope-bar", role: "toolbar", "aria-label": "scope view" },
         this.sigBox, this.addSel, h("span", { class: "spacer" }),
         h("label", {}, "window", this.winSel), this.pauseBtn, this.liveBtn,
@@ -293,7 +303,12 @@ export class ScopePanel {
       const was = this.onScreen;
       this.onScreen = entries[entries.length - 1].isIntersecting;
       if (this.onScreen && !was) this.tick();
-    }).observe(this.root);
+    }).observe(this.body);
+    const q = new URLSearchParams(location.search).get("scope");
+    let hidden = false;
+    try { hidden = localStorage.getItem(HIDDEN_KEY) === "1"; } catch { /* private mode */ }
+    if (q !== null) hidden = q === "0";
+    this.showHidden(hidden);
     this.tick();
     setInterval(() => this.tick(), LIVE_PERIOD_MS);
     this.pollTrigger();   // then again and again: one long poll outstanding (see pollTrigger)
@@ -416,10 +431,32 @@ export class ScopePanel {
     u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
   }
 
+  /** Hide the card's body (nothing fetched or drawn, its keys off; the trigger's long poll goes
+   * on) or show it again, live; the choice is remembered (a page's ?scope=0 / 1 overrides it). */
+  setHidden(hidden) {
+    try { localStorage.setItem(HIDDEN_KEY, hidden ? "1" : "0"); } catch { /* ignore */ }
+    this.showHidden(hidden);
+    if (!hidden) this.goLive();
+  }
+
+  showHidden(hidden) {
+    this.hidden = hidden;
+    this.body.hidden = hidden;
+    this.hiddenMsg.hidden = !hidden;
+    this.root.dataset.hidden = String(hidden);
+    this.toggleBtn.textContent = hidden ? "Show" : "Hide";
+    this.toggleBtn.setAttribute("aria-pressed", String(!hidden));
+  }
+
+  /** The card's views are worth fetching: shown, on screen, in a visible tab. */
+  visible() {
+    return !this.hidden && this.onScreen && !document.hidden;
+  }
+
   // -- fetching -----------------------------------------------------------------------------------
   tick() {
     if (!this.ready) return;
-    if (this.live && this.source === "ring" && this.onScreen && !document.hidden) this.fetchView(false);
+    if (this.live && this.source === "ring" && this.visible()) this.fetchView(false);
   }
 
   /** Fetch the current view (min/max per pixel, or every sample when few). */
@@ -771,7 +808,7 @@ export class ScopePanel {
 
   async updateXY(force) {
     if (!this.ready || !this.meta) return;
-    if (!force && !(this.live || this.xyMode === "accumulate")) return;
+    if (!force && (!(this.live || this.xyMode === "accumulate") || !this.visible())) return;
     const p = XY_PRESETS[this.xy.preset];
     const params = { signals: `${p.x},${p.y}`, source: this.source, max_points: 65536 };
     if (this.xyMode === "accumulate" && this.source === "ring") {
@@ -972,7 +1009,7 @@ export class ScopePanel {
 
   // -- keyboard --------------------------------------------------------------------------------------------
   onKey(e) {
-    if (typing(document.activeElement) || e.ctrlKey || e.metaKey || e.altKey) return;
+    if (this.hidden || typing(document.activeElement) || e.ctrlKey || e.metaKey || e.altKey) return;
     const k = e.key;
     const anyCursor = this.cursors.a !== null || this.cursors.b !== null;
     const arrow = (dir) => (anyCursor ? this.nudgeCursor(dir, e.shiftKey) : this.pan(dir * (e.shiftKey ? 1 : 0.25)));
