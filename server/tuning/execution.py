@@ -23,6 +23,9 @@ from typing import Any
 __all__ = ["ClusterError", "DaskCluster", "Execution", "LocalPool", "open_execution"]
 
 CONNECT_TIMEOUT_S = 3.0
+HANDSHAKE_TIMEOUT_S = 10.0
+"""After a connection is made, the time a scheduler has to send its handshake, s (a loaded
+scheduler's event loop may answer late; a port that never answers is given up then)."""
 
 
 class ClusterError(RuntimeError):
@@ -89,7 +92,8 @@ class LocalPool(Execution):
 def _refused(address: str, timeout_s: float) -> bool:
     """A ``tcp://HOST:PORT`` address whose host refuses a TCP connection (no process listens
     on the port); ``False`` for other schemes, or when the connection is made or times out
-    (Dask then says what it finds)."""
+    (Dask then says what it finds).  A scheduler notes the probe at its info level only
+    ("Connection from … closed before handshake completed")."""
     scheme, _, rest = address.partition("://")
     host, _, port = rest.rpartition(":")
     if scheme != "tcp" or not port.isdigit():
@@ -103,11 +107,12 @@ def _refused(address: str, timeout_s: float) -> bool:
     return False
 
 
-def _client(address: str, timeout_s: float) -> Any:
-    """``distributed.Client(address)``, given up ``timeout_s`` + 1 s on: Dask's own ``timeout``
-    bounds the connection attempts, not the handshake after it (distributed 2026.11
-    ``comm.core.connect`` reads the peer's handshake with no timeout), so a port that accepts
-    and never answers (a hung scheduler, another service) would hang the command forever.
+def _client(address: str, timeout_s: float, handshake_timeout_s: float) -> Any:
+    """``distributed.Client(address)``, given up ``timeout_s + handshake_timeout_s`` on (s):
+    Dask's own ``timeout`` bounds the connection attempts, not the handshake after it (``comm.core.connect`` reads
+    the peer's handshake with no timeout, by design since dask/distributed#7698: a slow
+    handshake is a loaded scheduler, not a dead one), so a port that accepts and never
+    answers (a hung scheduler, another service) would hang the command forever.
     The client is made on a daemon thread left behind when it does not return."""
     from distributed import Client
 
@@ -121,9 +126,10 @@ def _client(address: str, timeout_s: float) -> Any:
 
     t = threading.Thread(target=make, name="dask-connect", daemon=True)
     t.start()
-    t.join(timeout_s + 1.0)
+    t.join(timeout_s + handshake_timeout_s)
     if t.is_alive():
-        raise TimeoutError(f"the port accepted the connection but sent no Dask handshake in {timeout_s + 1:g} s")
+        raise TimeoutError(f"the port accepted the connection but sent no Dask handshake in "
+                           f"{timeout_s + handshake_timeout_s:g} s")
     if "error" in box:
         raise box["error"]
     return box["client"]
@@ -131,9 +137,12 @@ def _client(address: str, timeout_s: float) -> Any:
 
 class DaskCluster(Execution):
     """A Dask distributed cluster through :class:`distributed.Client`.  Raises
-    :class:`ClusterError` within ``timeout_s`` when the scheduler does not answer."""
+    :class:`ClusterError` at once when the connection is refused, within ``timeout_s`` (s)
+    when no connection is made, ``handshake_timeout_s`` (s) later when the port accepts and
+    sends no Dask handshake."""
 
-    def __init__(self, address: str, *, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    def __init__(self, address: str, *, timeout_s: float = CONNECT_TIMEOUT_S,
+                 handshake_timeout_s: float = HANDSHAKE_TIMEOUT_S) -> None:
         self.address = address
         self.where = f"Dask cluster {address}"
         start = f"start it with `dask scheduler` and workers with `dask worker {address}`"
@@ -141,7 +150,7 @@ class DaskCluster(Execution):
             raise ClusterError(f"cannot reach the Dask scheduler at {address}: the connection was refused "
                                f"(nothing listens there); {start}")
         try:
-            self.client = _client(address, timeout_s)
+            self.client = _client(address, timeout_s, handshake_timeout_s)
         except (OSError, TimeoutError, ValueError) as exc:
             raise ClusterError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s "
                                f"({type(exc).__name__}: {exc}); {start}") from None

@@ -19,7 +19,7 @@ import pytest
 
 from server.analysis.sweep import run_one
 from server.testing.dask_cluster import loopback_cluster
-from server.tuning.execution import CONNECT_TIMEOUT_S, ClusterError, DaskCluster, open_execution
+from server.tuning.execution import ClusterError, DaskCluster, open_execution
 from server.tuning.study import Study
 from tests.server.tuning.helpers import SHORT_S, short_spec
 
@@ -75,8 +75,9 @@ def _port(listening: bool) -> Iterator[int]:
 
 def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
     """test that a cluster address where nothing listens fails at once (the refused connection
-    said), one that does not answer within the connect timeout (3 s), each naming the address
-    and how to start a scheduler; a malformed address is refused at once"""
+    said), one that accepts and sends no handshake once the connect and handshake timeouts
+    are over (Dask's client alone waits for ever), each naming the address and how to start
+    a scheduler; a malformed address is refused at once"""
     with _port(listening=False) as port:
         addr = f"tcp://127.0.0.1:{port}"
         t0 = time.monotonic()
@@ -84,12 +85,12 @@ def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
             open_execution(addr)
         assert time.monotonic() - t0 < 1.0
     assert addr in str(err.value) and "dask scheduler" in str(err.value)
-    with _port(listening=True) as port:
+    with _port(listening=True) as port:  # (shorter waits than the defaults, 3 s and 10 s)
         addr = f"tcp://127.0.0.1:{port}"
         t0 = time.monotonic()
-        with pytest.raises(ClusterError, match=f"within {CONNECT_TIMEOUT_S:g} s") as err:
-            open_execution(addr)
-        assert CONNECT_TIMEOUT_S - 0.1 <= time.monotonic() - t0 < CONNECT_TIMEOUT_S + 5.0
+        with pytest.raises(ClusterError, match="sent no Dask handshake in 2 s") as err:
+            DaskCluster(addr, timeout_s=1.0, handshake_timeout_s=1.0)
+        assert 1.9 <= time.monotonic() - t0 < 6.0
     assert addr in str(err.value) and "dask scheduler" in str(err.value)
     with pytest.raises(ClusterError, match="tcp://HOST"):
         open_execution("127.0.0.1:8786")
