@@ -284,7 +284,18 @@ def test_every_layout_keeps_cards_apart_and_plots_inside_their_cards(server, pan
         page.set_viewport_size({"width": width, "height": 700})
         first = wait_until(lambda: (s := summary(page)) and all(p["points"] > 10 for p in s["plots"].values()) and s,
                            timeout_s=WAIT_S, what="plots drawn", describe=lambda: summary(page))
-        before = page.evaluate(_LAYOUT_JS)
+        # the plots resize to the new width in their ResizeObservers' next callbacks: the
+        # layout first settles (the same widths 0.3 s apart), then it must stay so
+        seen = [page.evaluate(_LAYOUT_JS)]
+
+        def settled() -> bool:
+            page.wait_for_timeout(300)
+            seen.append(page.evaluate(_LAYOUT_JS))
+            return seen[-1]["widths"] == seen[-2]["widths"]
+
+        wait_until(settled, timeout_s=WAIT_S, what="the layout settled at the new width",
+                   describe=lambda: [x["widths"] for x in seen[-3:]])
+        before = seen[-1]
         wait_until(lambda: all(p["lastT"] > first["plots"][k]["lastT"] + 2.0
                                for k, p in summary(page)["plots"].items()),
                    timeout_s=WAIT_S, what="every plot advanced by 2 s", describe=lambda: summary(page))
