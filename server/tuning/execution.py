@@ -89,31 +89,38 @@ class LocalPool(Execution):
             self._pool = None
 
 
-def _refused(address: str, timeout_s: float) -> bool:
-    """A ``tcp://HOST:PORT`` address whose host refuses a TCP connection (no process listens
-    on the port); ``False`` for other schemes, or when the connection is made or times out
-    (Dask then says what it finds).  A scheduler notes the probe at its info level only
-    ("Connection from … closed before handshake completed")."""
+def _unreachable(address: str, timeout_s: float) -> str | None:
+    """Why a TCP connection to a ``tcp://HOST:PORT`` address cannot be made, at once when it
+    is refused (no process listens on the port: Dask would retry for the whole timeout) or
+    after ``timeout_s`` (s) without an answer; ``None`` when it is made, and for other schemes
+    or errors (Dask then says what it finds).  A scheduler notes the probe at its info level
+    only ("Connection from … closed before handshake completed")."""
     scheme, _, rest = address.partition("://")
     host, _, port = rest.rpartition(":")
     if scheme != "tcp" or not port.isdigit():
-        return False
+        return None
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
     except ConnectionRefusedError:
-        return True
+        return "the connection was refused (nothing listens there)"
+    except TimeoutError:
+        return f"no answer within {timeout_s:g} s"
     except OSError:
-        return False
-    return False
+        return None
+    return None
+
+
+class _NoHandshake(TimeoutError):
+    """The port took the connection and sent no Dask handshake in time."""
 
 
 def _client(address: str, timeout_s: float, handshake_timeout_s: float) -> Any:
     """``distributed.Client(address)``, given up ``timeout_s + handshake_timeout_s`` on (s):
-    Dask's own ``timeout`` bounds the connection attempts, not the handshake after it (``comm.core.connect`` reads
-    the peer's handshake with no timeout, by design since dask/distributed#7698: a slow
-    handshake is a loaded scheduler, not a dead one), so a port that accepts and never
-    answers (a hung scheduler, another service) would hang the command forever.
-    The client is made on a daemon thread left behind when it does not return."""
+    Dask's own ``timeout`` bounds the connection attempts, not the handshake after them
+    (``comm.core.connect`` reads the peer's handshake with no timeout, by design since
+    dask/distributed#7698: a slow handshake is a loaded scheduler, not a dead one), so a port
+    that accepts and never answers (a hung scheduler, another service) would hang the command
+    for ever.  The client is made on a daemon thread, left behind when it does not return."""
     from distributed import Client
 
     box: dict[str, Any] = {}
@@ -128,8 +135,8 @@ def _client(address: str, timeout_s: float, handshake_timeout_s: float) -> Any:
     t.start()
     t.join(timeout_s + handshake_timeout_s)
     if t.is_alive():
-        raise TimeoutError(f"the port accepted the connection but sent no Dask handshake in "
-                           f"{timeout_s + handshake_timeout_s:g} s")
+        raise _NoHandshake(f"the port accepted the connection but sent no Dask handshake in "
+                           f"{timeout_s + handshake_timeout_s:g} s (a hung scheduler, or no Dask scheduler)")
     if "error" in box:
         raise box["error"]
     return box["client"]
@@ -146,11 +153,13 @@ class DaskCluster(Execution):
         self.address = address
         self.where = f"Dask cluster {address}"
         start = f"start it with `dask scheduler` and workers with `dask worker {address}`"
-        if _refused(address, timeout_s):  # (Dask would retry for the whole timeout)
-            raise ClusterError(f"cannot reach the Dask scheduler at {address}: the connection was refused "
-                               f"(nothing listens there); {start}")
+        why = _unreachable(address, timeout_s)
+        if why is not None:
+            raise ClusterError(f"cannot reach the Dask scheduler at {address}: {why}; {start}")
         try:
             self.client = _client(address, timeout_s, handshake_timeout_s)
+        except _NoHandshake as exc:
+            raise ClusterError(f"cannot reach the Dask scheduler at {address}: {exc}; {start}") from None
         except (OSError, TimeoutError, ValueError) as exc:
             raise ClusterError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s "
                                f"({type(exc).__name__}: {exc}); {start}") from None

@@ -63,27 +63,43 @@ def test_a_study_on_two_workers_survives_one_killed_mid_study_and_sweep_runs_the
 
 
 @contextlib.contextmanager
-def _port(listening: bool) -> Iterator[int]:
-    """A loopback TCP port of ours: bound only (a connection is refused: nothing listens) or
-    listening and never answering (a connection is made, the Dask handshake gets no reply)."""
-    with socket.socket() as s:
+def _port(listening: bool, full: bool = False) -> Iterator[int]:
+    """A loopback TCP port of ours: bound only (a connection is refused: nothing listens),
+    listening and never answering (a connection is made, the Dask handshake gets no reply),
+    or ``full``: its accept queue filled by connections never accepted, so that the kernel
+    drops a new connection's SYN (a host that does not answer)."""
+    with contextlib.ExitStack() as stack:
+        s = stack.enter_context(socket.socket())
         s.bind(("127.0.0.1", 0))
         if listening:
-            s.listen(8)
+            s.listen(0 if full else 8)
+        for _ in range(4 if full else 0):
+            c = stack.enter_context(socket.socket())
+            c.setblocking(False)
+            with contextlib.suppress(BlockingIOError):
+                c.connect(s.getsockname())
         yield s.getsockname()[1]
 
 
 def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
     """test that a cluster address where nothing listens fails at once (the refused connection
-    said), one that accepts and sends no handshake once the connect and handshake timeouts
-    are over (Dask's client alone waits for ever), each naming the address and how to start
-    a scheduler; a malformed address is refused at once"""
+    said), one that does not answer once the connect timeout is over, one that accepts and
+    sends no handshake once the connect and handshake timeouts are over (Dask's client alone
+    waits for ever), each naming the address and how to start a scheduler; a malformed
+    address is refused at once"""
     with _port(listening=False) as port:
         addr = f"tcp://127.0.0.1:{port}"
         t0 = time.monotonic()
         with pytest.raises(ClusterError, match="connection was refused") as err:
             open_execution(addr)
         assert time.monotonic() - t0 < 1.0
+    assert addr in str(err.value) and "dask scheduler" in str(err.value)
+    with _port(listening=True, full=True) as port:  # (a shorter wait than the default 3 s)
+        addr = f"tcp://127.0.0.1:{port}"
+        t0 = time.monotonic()
+        with pytest.raises(ClusterError, match="no answer within 1 s") as err:
+            DaskCluster(addr, timeout_s=1.0)
+        assert 0.9 <= time.monotonic() - t0 < 3.0
     assert addr in str(err.value) and "dask scheduler" in str(err.value)
     with _port(listening=True) as port:  # (shorter waits than the defaults, 3 s and 10 s)
         addr = f"tcp://127.0.0.1:{port}"
