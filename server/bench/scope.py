@@ -27,7 +27,9 @@ and gives no ``target_*``, ``None``: every part run once, in ≈ 30 s):
    the whole capture again; the page's ``requestAnimationFrame`` rate meanwhile, fps (target
    ≥ 30 fps), its longest frame and p99, the views redrawn and fetched per second;
 5. the loop's **lateness** p99 / max over ``seconds`` without a trigger and with a normal-mode
-   trigger armed that takes captures all along (they should not differ beyond noise).
+   trigger armed that takes captures all along (they should not differ beyond noise): either
+   edge of the chattering motor torque about its median of the last 0.5 s, a quarter of its
+   10–90 % spread as hysteresis, 0.25 s captures.
 
 The browser runs on the CPUs the control loop does not use, as a user's computer would; the
 page is the panel with the 3D view hidden and one live plot (``?viser=0&plots=position``).
@@ -308,9 +310,14 @@ def _lateness(http: Any, seg: Any, seconds: float) -> dict[str, Any]:
     out: dict[str, Any] = {}
     http.post("/api/scope/disarm").raise_for_status()
     out["lateness_no_trigger"] = lateness()
-    http.post("/api/scope/arm", json={"condition": "either", "source": "tau_m_applied_Nm", "level": 0.0,
-                                      "hysteresis": 0.05, "length_s": 0.5, "mode": "normal",
-                                      "max_captures": 1000}).raise_for_status()
+    # either edge of the chattering torque about its own median (the holding torque against
+    # gravity is not 0), with a quarter of its 10–90 % spread as hysteresis: captures all along
+    tau = seg.window(1000)["tau_m_applied_Nm"].astype(float)  # the last 0.5 s
+    lo, mid, hi = np.percentile(tau, [10, 50, 90])
+    out["trigger_level_Nm"], out["trigger_hysteresis_Nm"] = float(mid), float(max(1e-6, 0.25 * (hi - lo)))
+    http.post("/api/scope/arm", json={"condition": "either", "source": "tau_m_applied_Nm",
+                                      "level": out["trigger_level_Nm"], "hysteresis": out["trigger_hysteresis_Nm"],
+                                      "length_s": 0.25, "mode": "normal", "max_captures": 1000}).raise_for_status()
     out["lateness_trigger_armed"] = lateness()
     out["captures_taken_meanwhile"] = http.get("/api/scope/status").json()["captures"]
     http.post("/api/scope/disarm").raise_for_status()

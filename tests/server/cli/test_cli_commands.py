@@ -1022,7 +1022,8 @@ def test_bench_scope(tmp_path: Path) -> None:
     assert fig["pan_zoom_capture"].startswith("capture"), str(proc)
     for k in ("lateness_no_trigger", "lateness_trigger_armed"):
         _ordered(fig[k], ["p99_us", "max_us"], 0.0, 5e6, proc)
-    _num(fig, "captures_taken_meanwhile", 1, 1000, proc)  # a normal-mode trigger on a chattering torque
+    _num(fig, "trigger_hysteresis_Nm", 1e-6, 10, proc)  # about the chattering torque's median
+    _num(fig, "captures_taken_meanwhile", 1, 1000, proc)  # a normal-mode trigger on that torque, in 1 s
     targets = [k for k in fig if k.startswith("target_")]
     assert len(targets) == 4 and all(fig[k] is None for k in targets), str(proc)
 
