@@ -75,7 +75,7 @@ class Sizes:
 
     @property
     def ring_samples(self) -> int:
-        """The samples the ring must hold before the requests (their windows, 200 spare)."""
+        """The samples the ring must hold before the requests: their windows, 2000 to spare."""
         return max(2 * self.scroll_samples, self.stats_samples) + 2_000
 
 
