@@ -5,10 +5,13 @@ gains and, once confirmed, is applied to the live loop; a refused question shows
 from __future__ import annotations
 
 import re
+import time
 
+import numpy as np
 import pytest
 
-from server.testing.browser import chromium_missing, sealab_server
+from server.testing.browser import chromium_missing, colour_stats, read_png, sealab_server
+from server.testing.waiting import wait_until
 from tests.web.panel_helpers import QUIET, panel_page, wait_js
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
@@ -18,11 +21,15 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow,
 def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_path, monkeypatch):
     """test that the card starts a study, shows progress and the front, previews a picked
     point, applies it only after the dialog's OK (GET /api/params shows its gains), and shows a
-    refused space at the space field"""
+    refused space at the space field; that it asks the study's status every 0.5 s while the
+    study runs and every 3 s once it is done (a panel left open does not poll twice a second)"""
     monkeypatch.setenv("SEALAB_STUDIES", str(tmp_path / "studies"))
     monkeypatch.setenv("SEALAB_PROFILES", str(tmp_path / "profiles"))
     with sealab_server(log_dir=tmp_path) as srv:
         with panel_page(srv.url + "?" + QUIET, "window.__sealab && window.__sealab.tune", "#tune", 30) as pg:
+            asked: list[float] = []  # when the card asked GET /api/tune/status (s since the epoch, the browser's)
+            pg.on("requestfinished", lambda r: asked.append(r.timing["startTime"] / 1000)
+                  if r.url.endswith("/api/tune/status") else None)
             pg.fill("#tune-space", "g_dob=10:5000")
             pg.click("#tune-start")
             wait_js(pg, "document.querySelector('#tune-space-error').textContent.includes('live limits')", 10,
@@ -32,10 +39,15 @@ def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_pat
             pg.fill("#tune-trials", "4")
             pg.fill("#tune-duration_s", "1.5")
             pg.fill("#tune-name", "panel")
+            started = time.time()
             pg.click("#tune-start")
             wait_js(pg, "document.querySelector('#tune-progress-box').dataset.state === 'done'"
                         " && document.querySelectorAll('#tune-points tr[data-trial]').length > 0", 120,
                     "document.querySelector('#tune-progress-text').textContent")
+            done = time.time()
+            running = [t for t in asked if started <= t <= done]
+            gaps = np.diff(running)
+            assert len(running) >= 3 and np.median(gaps) <= 1.5, (done - started, gaps)  # 0.5 s + the answer
             assert "4/4" in pg.inner_text("#tune-progress-text")
             pg.locator("#tune-points tr[data-trial]").first.click()
             wait_js(pg, "document.querySelector('#tune-preview-info').textContent.includes('live gains → point')", 60,
@@ -55,5 +67,13 @@ def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_pat
             point = srv.get("/api/tune/studies/panel/trials")
             g = next(t for t in point if t["number"] == number)["params"]["g_dob"]
             assert srv.get("/api/params")["values"]["observer.g_dob_rad_s"] == pytest.approx(g)
-            pg.locator("#tune").screenshot(path=str(tmp_path / "tune.png"))
-            assert (tmp_path / "tune.png").stat().st_size > 20_000
+            # (playwright's sync API hands over the page's events only within its own calls)
+            wait_until(lambda: pg.wait_for_timeout(250) or len([t for t in asked if t > done]) >= 3, timeout_s=30,
+                       what="three status requests after the study", describe=lambda: np.diff(asked).round(2))
+            idle = np.diff([t for t in asked if t > done])
+            assert idle.min() >= 2.9, idle  # every 3 s once no study runs
+            # the front as drawn: its points (red, the picked one larger) and the preset's own gains (a star)
+            pg.locator("#tune-front").screenshot(path=str(tmp_path / "tune-front.png"))
+            img = read_png(tmp_path / "tune-front.png")
+            front, star = colour_stats(img, ["#e57373"]), colour_stats(img, ["#ffd54f"], tol=0.15)
+            assert front["pixels"] >= 60 and star["pixels"] >= 15, (front["pixels"], star["pixels"])

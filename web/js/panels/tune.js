@@ -9,7 +9,8 @@
 import { api } from "../core/api.js";
 import { fmt, h, toast } from "../core/ui.js";
 
-const POLL_MS = 500;
+const POLL_MS = 500;        // GET /api/tune/status while a study runs or stops here
+const IDLE_POLL_MS = 3000;  // ... otherwise (a study started elsewhere shows within this)
 const COLORS = { trial: "#4fc3f7", front: "#e57373", base: "#ffd54f", infeasible: "#5c6470", current: "#9aa4b2", point: "#81c784" };
 const FIELDS = [
   { name: "name", label: "study", value: "fig4b-quiet", title: "the study's name (a new one, or an existing one to resume)" },
@@ -154,6 +155,7 @@ export class TunePanel {
     this.selected = null;     // trial number picked
     this.pending = null;      // what the dialog's OK does
     this.status = { state: "idle" };
+    this.pollTimer = null;    // the next GET /api/tune/status
     this.build();
     this.refreshStudies();
     this.loadProfiles();
@@ -275,6 +277,7 @@ export class TunePanel {
       this.status = await api.raw("POST", "/api/tune/studies", this.body());
       this.studyName = this.status.study;
       this.renderStatus();
+      this.pollSoon();
       await this.refreshStudies(this.studyName);
     } catch (err) { this.showErrors(err); }
   }
@@ -288,14 +291,20 @@ export class TunePanel {
       this.status = await api.raw("POST", `/api/tune/studies/${encodeURIComponent(name)}/resume`, b);
       this.studyName = name;
       this.renderStatus();
+      this.pollSoon();
     } catch (err) { this.showErrors(err); }
   }
 
   async stop() {
-    try { this.status = await api.raw("POST", "/api/tune/stop"); this.renderStatus(); } catch (err) { toast(err.message, "error"); }
+    try { this.status = await api.raw("POST", "/api/tune/stop"); this.renderStatus(); this.pollSoon(); } catch (err) { toast(err.message, "error"); }
   }
 
+  /** Poll the status: every POLL_MS while a study runs or stops, IDLE_POLL_MS otherwise (a
+   * panel left open asks every 3 s, not twice a second); start, resume and stop poll again at
+   * once (pollSoon), so the faster pace begins with them. */
   async poll() {
+    clearTimeout(this.pollTimer);
+    this.pollTimer = null;
     try {
       const prev = this.status;
       this.status = await api.raw("GET", "/api/tune/status");
@@ -303,7 +312,16 @@ export class TunePanel {
       const s = this.status;
       if (s.study && (s.done !== prev.done || s.state !== prev.state)) await this.refreshStudies(s.study);
     } catch { /* the server restarts: try again */ }
-    setTimeout(() => this.poll(), POLL_MS);
+    if (this.pollTimer === null) this.schedulePoll();
+  }
+
+  schedulePoll(ms = ["running", "stopping"].includes(this.status.state) ? POLL_MS : IDLE_POLL_MS) {
+    clearTimeout(this.pollTimer);
+    this.pollTimer = setTimeout(() => this.poll(), ms);
+  }
+
+  pollSoon() {
+    this.schedulePoll(0);
   }
 
   renderStatus() {
