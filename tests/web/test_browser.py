@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 
 from control_core.scenario import PRESETS, apply_settings, simulate
@@ -21,6 +22,7 @@ from server.testing.browser import (
     chromium_missing,
     plot_areas,
     plot_contents,
+    read_png,
     sealab_server,
     warm_up,
 )
@@ -483,7 +485,7 @@ def test_recording_and_experiment_from_the_panel(server, panel, clean):
 def test_preset_keeping_the_state_shows_its_approach(server, panel, clean, tmp_path):
     """test that "keep state" runs a preset from where the link hangs: the health bar shows the
     approach's phase and progress while the loop brings the link to the start, then hides it
-    when the experiment runs (and a screenshot shows it)"""
+    when the experiment runs (its bar, screenshot, drawn to the progress)"""
     page = panel
     assert page.is_visible("#preset-keep-label")  # the simulator: the choice is offered
     page.check("#preset-keep")
@@ -496,13 +498,21 @@ def test_preset_keeping_the_state_shows_its_approach(server, panel, clean, tmp_p
         name = page.inner_text("#h-phase-name")
         seen.add(name)
         progress = float(page.eval_on_selector("#h-phase-progress", "e => e.value"))
-        return ("moving to start" in name and 0.05 < progress < 1.0) and (name, progress)
+        return ("moving to start" in name and 0.15 < progress < 1.0) and (name, progress)
 
     wait_until(phase_shown, timeout_s=WAIT_S, what="the approach's phase and progress shown",
                describe=lambda: (seen, server.get("/api/status")["approach"]))
-    shot = tmp_path / "approach.png"
-    page.screenshot(path=str(shot))
-    assert shot.stat().st_size > 10_000
+    # the bar as drawn (past 15 %: a sliver hides under its rounded end): filled from
+    # the left to the progress read just before and after the shot
+    bar = tmp_path / "approach-progress.png"
+    before = float(page.eval_on_selector("#h-phase-progress", "e => e.value"))
+    page.locator("#h-phase-progress").screenshot(path=str(bar), animations="disabled")
+    after = float(page.eval_on_selector("#h-phase-progress", "e => e.value"))
+    img = read_png(bar)
+    row = img[:, 2:-2].mean(axis=0)  # the columns' colours, the rounded ends (2 px each) left out
+    filled = np.nonzero(np.abs(row - row[-1]).max(axis=1) > 0.15)[0]  # columns unlike the empty end
+    drawn = (filled.max() + 1 + 2) / img.shape[1] if filled.size else 0.0
+    assert filled.size and before - 0.03 <= drawn <= after + 0.03, (before, drawn, after)  # (1 px: 0.02)
     page.wait_for_selector("#h-phase[hidden][data-phase=run]", state="attached", timeout=WAIT_MS)
     assert not page.is_visible("#h-phase")
     st = server.get("/api/status")

@@ -12,6 +12,7 @@ import pytest
 
 from server.recording.mcap_io import load_recording
 from server.testing.waiting import wait_until
+from tests.image_checks import check_figure
 from tests.state_helpers import api_rig
 
 SHORT = {"excitation": {"duration_s": 4.0, "f0_hz": 2.0, "amplitude": 0.6}, "validation_s": 1.5}
@@ -73,7 +74,9 @@ def test_identify_records_fits_and_its_fit_becomes_the_nominal_and_a_profile(rig
                           "--json", "--plot", str(tmp_path / "bode.png")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["metrics"]["k"] == pytest.approx(fit["params"]["k"], rel=1e-9)
-    assert (tmp_path / "bode.png").stat().st_size > 20_000
+    # magnitude, phase, coherence of the three plant responses (C0's coherent band is the narrowest)
+    partly = ("C0", 0.4)
+    check_figure(tmp_path / "bode.png", panels=[["C0", "C1", "C2"], [partly, "C1", "C2"], [partly, "C1", "C2"]])
 
 
 @pytest.mark.slow
@@ -158,7 +161,8 @@ def test_a_position_reference_identification_gives_its_closed_loop_and_refuses_u
     rep = json.loads(out.stdout)
     assert rep["metrics"]["bandwidth_position_hz"] == pytest.approx(res["bandwidths_hz"]["position"], rel=1e-9)
     assert "k" not in rep["metrics"] and rep["injection"] == "position"
-    assert (tmp_path / "bode.png").stat().st_size > 20_000
+    # the three plant responses and the closed loop (C3, the widest line) drawn across the band
+    check_figure(tmp_path / "bode.png", panels=[["C0", "C1", "C2", "C3"], ["C1", "C2", "C3"], ["C2", "C3"]])
 
 
 def test_a_position_chirp_to_200_hz_is_refused_naming_the_torque_limit_and_the_torque_it_needs(rig):

@@ -12,6 +12,7 @@ from control_core.scenario import apply_settings, get_preset, simulate
 from server.analysis.identification import analyze_records
 from server.testing.identification import run_identification
 from server.testing.kept_state import emulated_can_backend
+from tests.image_checks import check_figure
 from tests.loop_helpers import loop_over, send
 
 TRUE = PlantParams()  #: the simulator's default plant (with the weight)
@@ -174,7 +175,8 @@ def test_position_reference_identification_gives_the_closed_loop_and_no_fit_belo
     text = _fit_text({"name": "position", "result": _summary(res)})
     assert "no two-mass fit" in text and "position loop" in text
     png = plot_identification(res, tmp_path / "bode.png")
-    assert png.stat().st_size > 20_000
+    # magnitude, phase, coherence: the three plant responses and the closed loop (C3) drawn across
+    check_figure(png, panels=[["C0", "C1", "C2", "C3"], ["C1", "C2", "C3"], ["C2", "C3"]])
 
 
 def test_force_reference_identification_against_a_wall_gives_the_closed_loop_without_a_free_link_fit():

@@ -15,6 +15,7 @@ import pytest
 from server.cli import main
 from server.testing.waiting import wait_until
 from server.tuning.study import Study
+from tests.image_checks import axes_boxes, ink_mask, read_png, trace_mask
 from tests.leakcheck_plugin import group_pids, mapped_semaphores, remove_semaphores
 
 QUESTION = ["fig4b", "--minimize", "rms_error", "--minimize", "hf_torque_rms", "--space", "g_dob=50:1000:log",
@@ -60,7 +61,11 @@ def test_tune_prints_the_front_resumes_after_a_kill_and_saves_a_point_as_a_profi
     r = _cli("tune", *QUESTION, "--trials", "4", "--study", "k", "--jobs", "2", "--plot", str(folders / "f.png"))
     assert r.returncode == 0, r.stderr
     assert "Pareto front of 'k'" in r.stdout and "preset" in r.stdout and "4 trials in" in r.stdout
-    assert (folders / "f.png").stat().st_size > 10_000
+    # the figure: one plot frame, the front drawn in it (C3: its markers and line, more than the
+    # legend's 80 px), a title above it
+    img = read_png(folders / "f.png")
+    (box,) = axes_boxes(img)
+    assert trace_mask(box.inner(img), "C3").sum() >= 200 and ink_mask(img[: box.top - 2]).any()
     before = {t.number: t.values for t in Study("k").finished_trials()}
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "tune", "--study", "k", "--trials", "40",
                              "--jobs", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
