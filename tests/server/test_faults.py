@@ -154,6 +154,7 @@ def test_sigterm_of_serve_stops_its_control_process_and_recorder_and_removes_the
         stop(proc)
 
 
+@pytest.mark.slow  # (four `sealab serve` starts: 5–7 s)
 def test_serve_on_a_taken_port_exits_2_naming_it_before_anything_starts(tmp_path):
     """test that `sealab serve` on a web port another process holds exits 2 naming the port, with
     no control process started and no segment made (on hardware that start would enable the

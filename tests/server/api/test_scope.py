@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-from scipy.signal import welch
 
 from control_core.metrics import step_metrics
 from server.testing.waiting import wait_until
@@ -346,6 +345,8 @@ def test_the_spectrum_peaks_at_the_frequency_of_a_sine_pushed_into_the_simulator
     p = ok(tc.get("/api/scope/spectrum", params={"signal": "tau_env_Nm", "seq0": seq0, "seq1": seq0 + 2000}))
     assert p["samples"] == 2000 and p["nperseg"] == 512 and p["resolution_hz"] == pytest.approx(2000 / 512)
     assert abs(p["peak_hz"] - 23.0) <= p["resolution_hz"], p["peak_hz"]
+    from scipy.signal import welch  # (here: scipy.signal costs every worker a second at collection)
+
     f, psd = welch(recs["tau_env_Nm"], fs=RATE_HZ, window="hann", nperseg=512)
     assert np.allclose(p["f_hz"], f) and np.allclose(p["psd"], psd, rtol=1e-9, atol=0)
 

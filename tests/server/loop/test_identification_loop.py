@@ -149,6 +149,7 @@ def _closed_loop(res: dict, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return np.asarray(d["f_hz"]), np.asarray(d["mag_db"]), np.asarray(d["coherence"])
 
 
+@pytest.mark.slow  # (4–5 s of identification)
 def test_position_reference_identification_gives_the_closed_loop_and_no_fit_below_the_resonance(tmp_path):
     """test that a position-reference chirp (0.02 rad, 2–20 Hz) on the live loop plays its
     reference (q_des = hold + r: it used to stay at the hold), gives the closed loop q_des → q

@@ -81,6 +81,7 @@ def _port(listening: bool, full: bool = False) -> Iterator[int]:
         yield s.getsockname()[1]
 
 
+@pytest.mark.slow  # (it waits out the connect timeouts: 3–5 s)
 def test_an_unreachable_scheduler_is_a_clear_error_within_seconds():
     """test that a cluster address where nothing listens fails at once (the refused connection
     said), one that does not answer once the connect timeout is over, one that accepts and
