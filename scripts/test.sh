@@ -7,7 +7,7 @@
 #                                             # the coverage per package printed and held to its
 #                                             # minimums (≈ 20 min, in one process: the 2 kHz
 #                                             # loops run traced)
-#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 52 s)
+#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 1 min)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test
