@@ -47,7 +47,8 @@ def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_pat
             done = time.time()
             running = [t for t in asked if started <= t <= done]
             gaps = np.diff(running)
-            assert len(running) >= 3 and np.median(gaps) <= 1.5, (done - started, gaps)  # 0.5 s + the answer
+            # 0.5 s + the answers (the list of studies too, when a trial ended): well under the idle 3 s
+            assert len(running) >= 3 and np.median(gaps) <= 2.0, (done - started, gaps)
             assert "4/4" in pg.inner_text("#tune-progress-text")
             pg.locator("#tune-points tr[data-trial]").first.click()
             wait_js(pg, "document.querySelector('#tune-preview-info').textContent.includes('live gains → point')", 60,
