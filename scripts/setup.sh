@@ -36,7 +36,10 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=.venv/.sealab-installed
 extras=""; [ $want_test = 1 ] && extras="[test]"
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || ! grep -qx "extras=$extras" "$stamp"; then
+# (again when pyproject.toml changed, or the tests' extras are wanted and not installed; an
+# install with them serves the runtime too)
+installed=$(cat "$stamp" 2>/dev/null || true)
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || { [ $want_test = 1 ] && [ "$installed" != "extras=[test]" ]; }; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e ".$extras"
   echo "extras=$extras" > "$stamp"

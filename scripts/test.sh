@@ -7,7 +7,8 @@
 #                                             # the coverage per package printed and held to its
 #                                             # minimums (≈ 20 min, in one process: the 2 kHz
 #                                             # loops run traced)
-#   .venv/bin/python -m pytest -n 3 -m "not browser and not rt and not slow"   # the fast part (≈ 1 min)
+#   bash scripts/test.sh --fast               # the fast part for everyday work (≈ 1 min): no
+#                                             # browser, real-time or slow test, three workers
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --test
@@ -21,6 +22,11 @@ unset PYTHONDONTWRITEBYTECODE
 # (a module marked xdist_group runs on one worker: its costly module fixture is made once;
 # the workers are handed tests in the order tests/conftest.py gives, not the biggest group first)
 workers=(-n "${SEALAB_TEST_WORKERS:-2}" --dist loadgroup --no-loadscope-reorder)
+if [ "${1:-}" = "--fast" ]; then
+  shift
+  # three workers on two cores: these tests mostly wait for a loop or a server
+  exec .venv/bin/python -m pytest -q -n "${SEALAB_TEST_WORKERS:-3}" -m "not browser and not rt and not slow" "$@"
+fi
 if [ "${1:-}" = "--coverage" ]; then
   shift
   rm -f .coverage .coverage.*
