@@ -28,23 +28,17 @@ FS = 2000.0
 TRUE = TwoMassModel(J_m=1.1e-3, J_l=2.135e-3, k=53.2, b_m=8e-3, b_l=2e-3, b_s=1e-2)
 
 
-def _signal():
-    """scipy.signal, imported by the tests that use it (at collection it would cost every
-    worker a second)."""
-    from scipy import signal
-
-    return signal
-
-
 def test_each_excitation_fills_its_band_starts_and_ends_at_zero_and_keeps_its_peak():
     """test that chirp, PRBS, multisine and stepped sine put their power inside [f0, f1], fade in
     and out to zero, and never exceed the amplitude"""
+    from scipy import signal  # (here: scipy.signal costs every worker a second at collection)
+
     for kind in ("chirp", "prbs", "multisine", "stepped_sine"):
         spec = ExcitationSpec(kind=kind, amplitude=0.4, f0_hz=5.0, f1_hz=100.0, duration_s=4.0)
         x = excitation(spec, FS)
         assert x.size == 8000 and np.max(np.abs(x)) <= 0.4 + 1e-12, kind
         assert abs(x[0]) < 1e-9 and abs(x[-1]) < 1e-3, kind
-        f, pxx = _signal().welch(x, FS, nperseg=1024)
+        f, pxx = signal.welch(x, FS, nperseg=1024)
         inside = pxx[(f >= 4.0) & (f <= 120.0)].sum() / pxx.sum()
         assert inside > {"prbs": 0.7, "stepped_sine": 0.93}.get(kind, 0.97), (kind, inside)
 
@@ -138,7 +132,8 @@ def test_bandwidth_of_a_first_order_loop():
     """test that the −3 dB bandwidth of y = x filtered by 1/(s/ω + 1) is ω/2π"""
     rng = np.random.default_rng(0)
     x = rng.standard_normal(40000)
-    signal = _signal()
+    from scipy import signal
+
     b, a = signal.butter(1, 20.0, fs=FS)
     y = signal.lfilter(b, a, x)
     frf = h1(x, y, FS, 2048)
