@@ -47,3 +47,50 @@ def wait_js(page: Any, cond: str, timeout_s: float, describe: str) -> None:
         page.wait_for_function(cond, timeout=int(timeout_s * 1000))
     except PlaywrightTimeout:
         raise AssertionError(f"{cond!r} not met in {timeout_s} s; card: {page.evaluate(describe)}") from None
+
+
+class HeldAnswer:
+    """The answer to one request of the page, answered by the server when the page sent it
+    (the state from then) but handed to the page only on :meth:`release`: a request under way
+    while the user acts, whose answer arrives after the action's own."""
+
+    def __init__(self, page: Any, url_glob: str) -> None:
+        self.page, self.url_glob = page, url_glob
+        self.held: list[tuple[Any, Any]] = []  # (route, the server's answer)
+        page.route(url_glob, self._route)
+
+    def _route(self, route: Any) -> None:
+        if self.held:
+            route.continue_()  # the requests after it pass
+        else:
+            self.held.append((route, route.fetch()))
+
+    def wait(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        """Wait until the page has sent the request; the server's answer (JSON)."""
+        from server.testing.waiting import wait_until
+
+        # (playwright's sync API hands over the page's events only within its own calls)
+        wait_until(lambda: self.page.wait_for_timeout(50) or self.held, timeout_s=timeout_s,
+                   what=f"a request to {self.url_glob} from the page")
+        return self.held[0][1].json()
+
+    def release(self) -> None:
+        """Hand the held answer to the page; later requests are no longer intercepted."""
+        route, answer = self.held[0]
+        route.fulfill(response=answer)
+        self.page.unroute(self.url_glob)
+
+
+def record_changes(page: Any, selector: str, value_js: str) -> None:
+    """From now on, note ``value_js`` (a JavaScript expression of the element ``e``) each time
+    the element ``selector`` or what it holds changes: :func:`changes` reads the notes."""
+    page.evaluate("""([sel, body]) => { const e = document.querySelector(sel); const value = new Function('e', body);
+        (window.__changes ||= {})[sel] = [value(e)];
+        new MutationObserver(() => window.__changes[sel].push(value(e)))
+            .observe(e, {attributes: true, childList: true, subtree: true, characterData: true}); }""",
+                  [selector, f"return ({value_js});"])
+
+
+def changes(page: Any, selector: str) -> list[Any]:
+    """The values :func:`record_changes` noted for ``selector``, the first one when it began."""
+    return page.evaluate("(sel) => window.__changes[sel]", selector)

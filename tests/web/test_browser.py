@@ -28,7 +28,7 @@ from server.testing.browser import (
 )
 from server.testing.waiting import wait_until
 from tests.state_helpers import clean_status, ok
-from tests.web.panel_helpers import QUIET
+from tests.web.panel_helpers import QUIET, HeldAnswer, changes, record_changes
 
 #: (one worker runs the module: its server and page are made once, and one panel streams at a time)
 pytestmark = [pytest.mark.xdist_group("panel-browser"), pytest.mark.browser,
@@ -431,12 +431,20 @@ def test_panel_with_token(panel, clean, tmp_path):
 
 def test_recording_and_experiment_from_the_panel(server, panel, clean):
     """test that Record/Stop in the panel makes a listed recording of every sample, and Run
-    executes a preset whose metrics are the simulator's for the same preset."""
+    executes a preset whose metrics are the simulator's for the same preset; that a list asked
+    for before either press and answered after it does not show the state from before."""
     page = panel
     page.fill("#recordings input[aria-label='recording name']", "panel rec")
+    held = HeldAnswer(page, "**/api/recordings")
+    page.evaluate("() => { window.__sealab.lower.recordings.refresh(); }")  # (not awaited: the answer is held)
+    assert held.wait()["active"] is None
+    record_changes(page, "#rec-toggle", "e.textContent")
     page.click("#rec-toggle")
     wait_until(lambda: server.get("/api/recordings")["active"] == "panel_rec.mcap", timeout_s=WAIT_S,
                what="recording started", describe=lambda: diag(page))
+    wait_until(lambda: "Stop" in changes(page, "#rec-toggle"), timeout_s=WAIT_S, what="the button turned to Stop",
+               describe=lambda: changes(page, "#rec-toggle"))
+    held.release()  # (the list from before the press)
 
     def recorded() -> int:
         rec = {r["name"]: r for r in server.get("/api/recordings")["recordings"]}.get("panel_rec.mcap") or {}
@@ -444,6 +452,8 @@ def test_recording_and_experiment_from_the_panel(server, panel, clean):
 
     wait_until(lambda: recorded() >= 2000, timeout_s=WAIT_S, what="1 s of samples recorded",
                describe=lambda: server.get("/api/recordings"))
+    shown = changes(page, "#rec-toggle")
+    assert "Record" not in shown[shown.index("Stop"):], shown  # the late list was dropped
     page.click("#rec-toggle")
     wait_until(lambda: server.get("/api/recordings")["active"] is None, timeout_s=WAIT_S, what="recording stopped")
     rec = {r["name"]: r for r in server.get("/api/recordings")["recordings"]}["panel_rec.mcap"]
@@ -465,7 +475,14 @@ def test_recording_and_experiment_from_the_panel(server, panel, clean):
     # recording also copies the ring's backlog, whose stop can outlast the runner's 10 s
     # under coverage on a loaded machine)
     page.uncheck("#experiments input[type='checkbox']")
+    held = HeldAnswer(page, "**/api/experiments")
+    page.evaluate("() => { window.__sealab.lower.experiments.refresh(); }")
+    n_runs = len(held.wait())
+    record_changes(page, "#exp-list", "e.rows.length")
     page.click("#exp-run")
+    wait_until(lambda: n_runs + 1 in changes(page, "#exp-list"), timeout_s=WAIT_S, what="the run listed",
+               describe=lambda: changes(page, "#exp-list"))
+    held.release()  # (the list from before the press)
     wait_until(lambda: (runs := server.get("/api/experiments")) and runs[0]["state"] in ("done", "failed"),
                timeout_s=90.0, what="experiment finished", describe=lambda: server.get("/api/experiments")[:1])
     run = server.get("/api/experiments")[0]
@@ -479,6 +496,8 @@ def test_recording_and_experiment_from_the_panel(server, panel, clean):
     assert run["metrics"]["saturated_fraction"] == expected["saturated_fraction"] == 0.0
     wait_until(lambda: "done" in page.locator(f"#exp-list tr[data-id='{run['id']}']").inner_text(), timeout_s=WAIT_S,
                what="experiment listed as done")
+    listed = changes(page, "#exp-list")
+    assert n_runs not in listed[listed.index(n_runs + 1):], listed  # the late list was dropped
     assert not page.errors, page.errors
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from server.testing.browser import chromium_missing, colour_stats, read_png, sealab_server
 from server.testing.waiting import wait_until
-from tests.web.panel_helpers import QUIET, panel_page, wait_js
+from tests.web.panel_helpers import QUIET, HeldAnswer, changes, panel_page, record_changes, wait_js
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow,
               pytest.mark.skipif(chromium_missing() is not None, reason=str(chromium_missing()))]
@@ -21,7 +21,8 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow,
 def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_path, monkeypatch):
     """test that the card starts a study, shows progress and the front, previews a picked
     point, applies it only after the dialog's OK (GET /api/params shows its gains), and shows a
-    refused space at the space field; that it asks the study's status every 0.5 s while the
+    refused space at the space field; that a status answer older than the one shown is dropped;
+    that it asks the study's status every 0.5 s while the
     study runs and every 3 s once it is done (a panel left open does not poll twice a second)"""
     monkeypatch.setenv("SEALAB_STUDIES", str(tmp_path / "studies"))
     monkeypatch.setenv("SEALAB_PROFILES", str(tmp_path / "profiles"))
@@ -39,12 +40,22 @@ def test_a_study_from_the_panel_and_its_point_applied_after_confirmation(tmp_pat
             pg.fill("#tune-trials", "4")
             pg.fill("#tune-duration_s", "1.5")
             pg.fill("#tune-name", "panel")
+            # a poll under way when Start is pressed: its answer (from before the press) arrives
+            # after the study's own and must not show the card idle again
+            held = HeldAnswer(pg, "**/api/tune/status")
+            record_changes(pg, "#tune-progress-box", "e.dataset.state")
+            pg.evaluate("window.__sealab.tune.pollSoon()")
+            assert held.wait()["state"] == "idle"
             started = time.time()
             pg.click("#tune-start")
+            wait_js(pg, "window.__changes['#tune-progress-box'].includes('running')", 10, "window.__changes")
+            held.release()
             wait_js(pg, "document.querySelector('#tune-progress-box').dataset.state === 'done'"
                         " && document.querySelectorAll('#tune-points tr[data-trial]').length > 0", 120,
                     "document.querySelector('#tune-progress-text').textContent")
             done = time.time()
+            states = changes(pg, "#tune-progress-box")
+            assert "idle" not in states[states.index("running"):], states  # the late answer was dropped
             running = [t for t in asked if started <= t <= done]
             gaps = np.diff(running)
             # 0.5 s + the answers (the list of studies too, when a trial ended): well under the idle 3 s

@@ -120,3 +120,22 @@ export const api = {
   /** Any endpoint (recordings, experiments): same headers and error handling. */
   raw: (method, path, body) => call(method, path, body),
 };
+
+/** Requests whose answers replace one another (a status, a list shown whole): the returned
+ * function sends one (the arguments of ``api.raw``) and resolves with its answer, and gives
+ * the answer to ``apply`` unless the answer of a request sent after it was applied already.
+ * A poll under way when the user acts would otherwise, on return, show the state from before
+ * the action over the action's own answer. */
+export function newestAnswers(apply) {
+  let sent = 0;
+  let applied = 0;
+  return async (method, path, body) => {
+    const n = ++sent;
+    const answer = await call(method, path, body);
+    if (n > applied) {
+      applied = n;
+      apply(answer);
+    }
+    return answer;
+  };
+}

@@ -3,7 +3,7 @@
 // REST: /api/recordings*, /api/experiments* (docs/api.md); export: ?format=csv|parquet
 // (docs/recordings.md).
 
-import { api, session } from "../core/api.js";
+import { api, newestAnswers, session } from "../core/api.js";
 import { $, fmt, h, toast } from "../core/ui.js";
 
 const MB = 1024 * 1024;
@@ -46,6 +46,7 @@ export class RecordingsPanel {
     document.addEventListener("scroll", () => {
       if (this.openMenu) { this.openMenu = null; this.closeMenus(); }
     }, true);
+    this.list = newestAnswers((data) => this.show(data));  // an answer older than the one shown is dropped
     this.refresh();
     setInterval(() => this.refresh(), 2000);
   }
@@ -113,8 +114,10 @@ export class RecordingsPanel {
   }
 
   async refresh() {
-    let data;
-    try { data = await call("GET", "/api/recordings"); } catch { return; }
+    try { await this.list("GET", "/api/recordings"); } catch { /* the server restarts: the next refresh */ }
+  }
+
+  show(data) {
     this.active = data.active;
     this.button.textContent = this.active ? "Stop" : "Record";
     this.button.classList.toggle("btn-danger", !!this.active);
@@ -158,6 +161,7 @@ export class ExperimentsPanel {
     api.presets().then((ps) => {
       this.preset.replaceChildren(...ps.map((p) => h("option", { value: p.name, title: p.description }, p.name)));
     }).catch(() => {});
+    this.list = newestAnswers((runs) => this.show(runs));  // an answer older than the one shown is dropped
     this.refresh();
     this.timer = setInterval(() => this.refresh(), 3000);
   }
@@ -175,8 +179,10 @@ export class ExperimentsPanel {
   }
 
   async refresh() {
-    let runs;
-    try { runs = await call("GET", "/api/experiments"); } catch { return; }
+    try { await this.list("GET", "/api/experiments"); } catch { /* the server restarts: the next refresh */ }
+  }
+
+  show(runs) {
     const running = runs.find((r) => r.state === "running" || r.state === "starting");
     this.button.disabled = !!running;
     this.state.textContent = running ? `running ${running.name}: ${Math.round(running.progress * 100)} %` : "";

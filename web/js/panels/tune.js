@@ -6,7 +6,7 @@
 // profiles saved from the live loop, diffed and loaded (confirmed).
 // REST: /api/tune/*, /api/gains/*, /api/profiles?kind=gains (docs/tuning.md).
 
-import { api } from "../core/api.js";
+import { api, newestAnswers } from "../core/api.js";
 import { fmt, h, toast } from "../core/ui.js";
 
 const POLL_MS = 500;        // GET /api/tune/status while a study runs or stops here
@@ -156,6 +156,8 @@ export class TunePanel {
     this.pending = null;      // what the dialog's OK does
     this.status = { state: "idle" };
     this.pollTimer = null;    // the next GET /api/tune/status
+    // requests answered with the status: an answer older than the one shown is dropped
+    this.askStatus = newestAnswers((s) => { this.status = s; this.renderStatus(); });
     this.build();
     this.refreshStudies();
     this.loadProfiles();
@@ -274,9 +276,8 @@ export class TunePanel {
   async start() {
     this.clearErrors();
     try {
-      this.status = await api.raw("POST", "/api/tune/studies", this.body());
-      this.studyName = this.status.study;
-      this.renderStatus();
+      const s = await this.askStatus("POST", "/api/tune/studies", this.body());
+      this.studyName = s.study;
       this.pollSoon();
       await this.refreshStudies(this.studyName);
     } catch (err) { this.showErrors(err); }
@@ -288,15 +289,14 @@ export class TunePanel {
     const trials = Number(this.inputs.trials.value) || 50;
     const b = { trials, ...(this.inputs.cluster.value.trim() ? { cluster: this.inputs.cluster.value.trim() } : {}) };
     try {
-      this.status = await api.raw("POST", `/api/tune/studies/${encodeURIComponent(name)}/resume`, b);
+      await this.askStatus("POST", `/api/tune/studies/${encodeURIComponent(name)}/resume`, b);
       this.studyName = name;
-      this.renderStatus();
       this.pollSoon();
     } catch (err) { this.showErrors(err); }
   }
 
   async stop() {
-    try { this.status = await api.raw("POST", "/api/tune/stop"); this.renderStatus(); this.pollSoon(); } catch (err) { toast(err.message, "error"); }
+    try { await this.askStatus("POST", "/api/tune/stop"); this.pollSoon(); } catch (err) { toast(err.message, "error"); }
   }
 
   /** Poll the status: every POLL_MS while a study runs or stops, IDLE_POLL_MS otherwise (a
@@ -307,10 +307,9 @@ export class TunePanel {
     this.pollTimer = null;
     try {
       const prev = this.status;
-      this.status = await api.raw("GET", "/api/tune/status");
-      this.renderStatus();
+      await this.askStatus("GET", "/api/tune/status");
       const s = this.status;
-      if (s.study && (s.done !== prev.done || s.state !== prev.state)) await this.refreshStudies(s.study);
+      if (s !== prev && s.study && (s.done !== prev.done || s.state !== prev.state)) await this.refreshStudies(s.study);
     } catch { /* the server restarts: try again */ }
     if (this.pollTimer === null) this.schedulePoll();
   }
