@@ -309,7 +309,7 @@ export class TunePanel {
       const prev = this.status;
       await this.askStatus("GET", "/api/tune/status");
       const s = this.status;
-      if (s !== prev && s.study && (s.done !== prev.done || s.state !== prev.state)) await this.refreshStudies(s.study);
+      if (s.study && (s.done !== prev.done || s.state !== prev.state)) await this.refreshStudies(s.study);
     } catch { /* the server restarts: try again */ }
     if (this.pollTimer === null) this.schedulePoll();
   }
